@@ -1,0 +1,83 @@
+"""Thrust effectiveness, eqs. (1)-(2): tau = B(alpha) u, its derivatives and the singularity measure.
+
+Column i of B is (cos a, sin a, -l_y cos a + l_x sin a): the yaw moment of a force (Fx, Fy) at (l_x, l_y)
+is l_x Fy - l_y Fx. (The extracted paper text prints "l_v"; it is l_y.)
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+def effectiveness(alpha: Array, x: Array, y: Array) -> Array:
+    """B(alpha), 3 x m."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.array([c, s, -y * c + x * s])
+
+
+def effectiveness_derivative(alpha: Array, x: Array, y: Array) -> Array:
+    """dB_i/d(alpha_i) column by column, 3 x m (B_i depends on alpha_i only)."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.array([-s, c, y * s + x * c])
+
+
+def force_jacobian(alpha: Array, u: Array, x: Array, y: Array) -> Array:
+    """d(B(alpha) u)/d(alpha), 3 x m: the linearisation in constraint (9)."""
+    return effectiveness_derivative(alpha, x, y) * u
+
+
+def columns(alpha: Array, x: Array, y: Array) -> tuple[Array, Array]:
+    """B(alpha) and dB/d(alpha) together, sharing one sin/cos (the hot path's version of the two above)."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    b = np.empty((3, alpha.size))
+    db = np.empty((3, alpha.size))
+    b[0], b[1], b[2] = c, s, x * s - y * c
+    db[0], db[1], db[2] = -s, c, y * s + x * c
+    return b, db
+
+
+def _adjugate3(m: Array) -> Array:
+    """Adjugate of a symmetric 3 x 3 matrix; well defined (and non-zero) where m is singular."""
+    a, b, c = m[0, 0], m[0, 1], m[0, 2]
+    d, e = m[1, 1], m[1, 2]
+    f = m[2, 2]
+    return np.array(
+        [
+            [d * f - e * e, c * e - b * f, b * e - c * d],
+            [c * e - b * f, a * f - c * c, b * c - a * e],
+            [b * e - c * d, b * c - a * e, a * d - b * b],
+        ]
+    )
+
+
+def manipulability(alpha: Array, x: Array, y: Array) -> tuple[float, Array]:
+    """det(B B^T) and its analytic gradient with respect to alpha.
+
+    With M = sum_i b_i b_i^T, d det(M) = tr(adj(M) dM) and dM/d(alpha_i) = b_i' b_i^T + b_i b_i'^T,
+    so d det/d(alpha_i) = 2 b_i^T adj(M) b_i'. The adjugate form stays exact at singular M, where
+    det(M) M^{-1} is undefined.
+    """
+    return manipulability_of(*columns(alpha, x, y))
+
+
+def manipulability_of(b: Array, db: Array) -> tuple[float, Array]:
+    """det(B B^T) and its gradient from B and dB/d(alpha) already computed."""
+    mm = b @ b.T
+    adj = _adjugate3(mm)
+    det = float(mm[0] @ adj[:, 0])
+    grad = 2.0 * (b * (adj @ db)).sum(axis=0)
+    return det, grad
+
+
+def manipulability_hessian(alpha: Array, x: Array, y: Array, h: float = 1e-6) -> Array:
+    """Hessian of det(B B^T), by central differences of the analytic gradient (used only off the hot path)."""
+    m = alpha.size
+    hess = np.empty((m, m))
+    for i in range(m):
+        e = np.zeros(m)
+        e[i] = h
+        hess[:, i] = (manipulability(alpha + e, x, y)[1] - manipulability(alpha - e, x, y)[1]) / (2 * h)
+    return 0.5 * (hess + hess.T)

@@ -1,0 +1,74 @@
+"""OSQP (ADMM), set up once per problem size and then only updated each sample.
+
+Accuracy: OSQP stops on residuals relative to the data, so at default tolerances (1e-3) it can miss the
+azimuth-rate bound by degrees when force rows are in the 1e5 N range. The SQP layer's scaling makes all
+rows unit-sized, tolerances here are tight, and solution polishing recovers the exact active set;
+warm starting from the previous sample keeps the iteration count low.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import osqp
+import scipy.sparse as sp
+
+from .base import QPProblem, QPSolution
+
+SETTINGS = dict(
+    eps_abs=1e-9,
+    eps_rel=1e-9,
+    max_iter=20000,
+    polishing=True,
+    polish_refine_iter=5,
+    warm_starting=True,
+    verbose=False,
+    scaling=10,
+    adaptive_rho=True,
+)
+
+
+class OsqpBackend:
+    name = "osqp"
+
+    def __init__(self) -> None:
+        self._solver: osqp.OSQP | None = None
+        self._shape: tuple[int, int] = (-1, -1)
+
+    def _setup(self, problem: QPProblem) -> None:
+        n, p = problem.h.size, problem.b_eq.size
+        # Constraint matrix [A_eq; I] in CSC with a fixed dense pattern (explicit zeros kept), so each
+        # sample only replaces its values.
+        indptr = np.arange(0, (p + 1) * n + 1, p + 1)
+        indices = np.concatenate([np.r_[np.arange(p), p + j] for j in range(n)])
+        a = sp.csc_matrix((self._a_values(problem), indices, indptr), shape=(p + n, n))
+        pmat = sp.csc_matrix((problem.h, np.arange(n), np.arange(n + 1)), shape=(n, n))
+        self._solver = osqp.OSQP()
+        lo, up = self._bounds(problem)
+        self._solver.setup(pmat, problem.f, a, lo, up, **SETTINGS)
+        self._shape = (n, p)
+
+    @staticmethod
+    def _a_values(problem: QPProblem) -> np.ndarray:
+        n = problem.h.size
+        return np.vstack([problem.a_eq, np.ones((1, n))]).T.ravel()
+
+    @staticmethod
+    def _bounds(problem: QPProblem) -> tuple[np.ndarray, np.ndarray]:
+        return np.concatenate([problem.b_eq, problem.lb]), np.concatenate([problem.b_eq, problem.ub])
+
+    def solve(self, problem: QPProblem) -> QPSolution:
+        if self._solver is None or self._shape != (problem.h.size, problem.b_eq.size):
+            self._setup(problem)
+        else:
+            lo, up = self._bounds(problem)
+            n = problem.h.size
+            self._solver.update(
+                q=problem.f, Ax=self._a_values(problem), l=lo, u=up,
+                Px=problem.h, Px_idx=np.arange(n),
+            )
+        assert self._solver is not None
+        res = self._solver.solve()
+        x = np.asarray(res.x, dtype=float)
+        status = str(res.info.status)
+        ok = status == "solved" and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
+        return QPSolution(x, ok, status, int(res.info.iter))
