@@ -1,0 +1,60 @@
+"""Shared fixtures: the paper's vessel, vessels made from dicts, and a minimal TOML writer for bad files."""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import pytest
+from thrustalloc.vessel import Vessel, load_vessel, parse_vessel, vessel_path
+
+
+@pytest.fixture(scope="session")
+def paper_vessel() -> Vessel:
+    return load_vessel()
+
+
+def paper_dict() -> dict[str, Any]:
+    """The paper vessel's file as a fresh dict, to be modified by a test."""
+    return tomllib.loads(vessel_path(None).read_text(encoding="utf-8"))
+
+
+def make_vessel(data: dict[str, Any], source: str = "<test>") -> Vessel:
+    return parse_vessel(copy.deepcopy(data), source=source)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, float) and not math.isfinite(v):
+        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
+    if isinstance(v, int | float):
+        return repr(v)
+    if isinstance(v, str):
+        return json.dumps(v)
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+def to_toml(data: dict[str, Any]) -> str:
+    """TOML text for a vessel-shaped dict: scalars, [tables] and [[arrays of tables]] one level deep."""
+    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)
+             or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+        elif isinstance(v, list) and v and isinstance(v[0], dict):
+            for t in v:
+                lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in t.items()]
+    return "\n".join(lines) + "\n"
+
+
+def write_vessel(directory: Path, data: dict[str, Any], name: str = "vessel.toml") -> Path:
+    path = directory / name
+    path.write_text(to_toml(data), encoding="utf-8")
+    return path
