@@ -19,7 +19,7 @@ from numpy.typing import NDArray
 
 from .cost import power
 from .qp import DEFAULT_BACKEND, make_backend
-from .sqp import Linearisation, SampleBounds, sqp_step
+from .sqp import Linearisation, SampleBounds, SqpStep
 from .vessel import Vessel, Weights
 
 Array = NDArray[np.float64]
@@ -65,8 +65,8 @@ class AllocatorState:
         return AllocatorState(self.alpha.copy(), self.u.copy(), self.tau.copy())
 
     def to_bytes(self) -> bytes:
-        m = self.alpha.size
-        return struct.pack("<4sI", b"TAS1", m) + np.concatenate([self.alpha, self.u, self.tau]).astype("<f8").tobytes()
+        values = np.concatenate([self.alpha, self.u, self.tau]).astype("<f8")
+        return struct.pack("<4sI", b"TAS1", self.alpha.size) + values.tobytes()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> AllocatorState:
@@ -87,108 +87,139 @@ class Allocator:
     ) -> None:
         if sqp_iterations < 1:
             raise ValueError("sqp_iterations must be >= 1")
-        self.vessel = vessel
-        self.weights = weights or vessel.weights
+        self.vessel = v = vessel
         self.backend_name = backend
         self.backend = make_backend(backend)
+        self._sqp = SqpStep(vessel, weights or vessel.weights, self.backend)
         self.sqp_iterations = sqp_iterations
-        self._tau_bound = vessel.tau_bound
-        self._tau_limit = TAU_CLAMP_FACTOR * self._tau_bound
+        m = v.m
+        # z = (u, alpha): one vector for limits, rates and the recovery, so each is one operation.
+        self._z_min = np.concatenate([v.u_min, v.alpha_min])
+        self._z_max = np.concatenate([v.u_max, v.alpha_max])
+        self._z_rate = np.concatenate([v.thrust_rate_max, v.rate_max])
+        self._thrust_rate_limited = bool(np.isfinite(v.thrust_rate_max).any())
+        self._rate_dt: tuple[float, Array] = (-1.0, self._z_rate)
+        tau_bound = v.tau_bound
+        self._tau_limit = (TAU_CLAMP_FACTOR * tau_bound).tolist()
+        self._saturation = (SATURATION_FRACTION * tau_bound).tolist()
+        self._m = m
         self.reset()
 
     # --- state -----------------------------------------------------------------------------------------
     def reset(self, alpha: Array | None = None, u: Array | None = None) -> None:
         v = self.vessel
-        a = v.alpha_init.copy() if alpha is None else np.clip(np.asarray(alpha, float), v.alpha_min, v.alpha_max)
-        uu = v.u_init.copy() if u is None else np.clip(np.asarray(u, float), v.u_min, v.u_max)
-        self._set(AllocatorState(a, uu, np.zeros(3)))
+        a = v.alpha_init if alpha is None else np.asarray(alpha, float)
+        uu = v.u_init if u is None else np.asarray(u, float)
+        self._set(np.minimum(np.maximum(np.concatenate([uu, a]), self._z_min), self._z_max), np.zeros(3))
 
-    def _set(self, state: AllocatorState) -> None:
-        self.state = state
-        # Derived from state.alpha alone, so restoring a state restores it bit for bit.
-        self._lin = Linearisation.at(self.vessel, state.alpha)
+    def _set(self, z: Array, tau: Array) -> None:
+        self._z = z
+        self._tau = tau
+        # Derived from alpha alone, so restoring a state restores it bit for bit.
+        self._lin = Linearisation.at(self.vessel, z[self._m :])
+
+    @property
+    def state(self) -> AllocatorState:
+        m = self._m
+        return AllocatorState(self._z[m:].copy(), self._z[:m].copy(), self._tau.copy())
 
     def get_state(self) -> AllocatorState:
-        return self.state.copy()
+        return self.state
 
     def set_state(self, state: AllocatorState) -> None:
-        if state.alpha.shape != (self.vessel.m,) or state.u.shape != (self.vessel.m,):
-            raise ValueError(f"state is for {state.alpha.size} thrusters, vessel has {self.vessel.m}")
-        self._set(state.copy())
+        m = self._m
+        if state.alpha.shape != (m,) or state.u.shape != (m,) or state.tau.shape != (3,):
+            raise ValueError(f"state is for {state.alpha.size} thrusters, vessel has {m}")
+        self._set(np.concatenate([state.u, state.alpha]).astype(float), state.tau.astype(float))
+
+    @property
+    def weights(self) -> Weights:
+        return self._sqp.weights
+
+    @weights.setter
+    def weights(self, weights: Weights) -> None:
+        if len(weights.omega) != self._m:
+            raise ValueError(f"omega needs {self._m} entries, got {len(weights.omega)}")
+        self._sqp.set_weights(weights)
 
     def set_weights(self, **changes: float | tuple[float, ...]) -> None:
         self.weights = replace(self.weights, **changes)  # type: ignore[arg-type]
 
     # --- one sample ------------------------------------------------------------------------------------
-    def sample_bounds(self, faults: NDArray[np.bool_], dt: float) -> SampleBounds:
+    def sample_bounds(self, faults: NDArray[np.bool_] | None, dt: float) -> SampleBounds:
         """Thrust, sector and rate limits for this sample, intersected; faulted thrusters pinned."""
-        v, st = self.vessel, self.state
-        u_lo = np.maximum(v.u_min, st.u - v.thrust_rate_max * dt)
-        u_hi = np.minimum(v.u_max, st.u + v.thrust_rate_max * dt)
-        a_lo = np.maximum(v.alpha_min, st.alpha - v.rate_max * dt)
-        a_hi = np.minimum(v.alpha_max, st.alpha + v.rate_max * dt)
-        # Magnitude limits take precedence over thrust-rate limits when both cannot hold (a recovered
-        # thruster whose u_min > 0 restarts at u_min).
-        empty = u_lo > u_hi
-        u_lo[empty] = u_hi[empty] = np.clip(st.u[empty], v.u_min[empty], v.u_max[empty])
-        # A faulted thruster gives no thrust at once (overriding the thrust-rate limit), azimuth held.
-        u_lo[faults] = u_hi[faults] = 0.0
-        a_lo[faults] = a_hi[faults] = st.alpha[faults]
-        return SampleBounds(u_lo, u_hi, a_lo, a_hi)
+        if self._rate_dt[0] != dt:
+            self._rate_dt = (dt, self._z_rate * dt)
+        z, rate, m = self._z, self._rate_dt[1], self._m
+        lo = np.maximum(self._z_min, z - rate)
+        hi = np.minimum(self._z_max, z + rate)
+        if self._thrust_rate_limited:
+            # Magnitude limits take precedence over thrust-rate limits when both cannot hold (a recovered
+            # thruster whose u_min > 0 restarts at u_min).
+            empty = np.flatnonzero(lo[:m] > hi[:m])
+            lo[empty] = hi[empty] = np.minimum(np.maximum(z[empty], self._z_min[empty]), self._z_max[empty])
+        if faults is not None and np.count_nonzero(faults):
+            # A faulted thruster gives no thrust at once (overriding the thrust-rate limit), azimuth held.
+            idx = np.flatnonzero(faults)
+            lo[idx] = hi[idx] = 0.0
+            lo[idx + m] = hi[idx + m] = z[idx + m]
+        return SampleBounds(lo, hi)
 
     def step(self, tau: Array, faults: Array | None = None, dt: float | None = None) -> Allocation:
-        v = self.vessel
+        v, m = self.vessel, self._m
         dt = v.sample_time if dt is None else float(dt)
-        if not (np.isfinite(dt) and dt > 0):
+        if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"step size must be finite and > 0, got {dt}")
-        f = np.zeros(v.m, dtype=bool) if faults is None else np.asarray(faults, dtype=bool).reshape(v.m)
+        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(m)
         status = Status.OK
-        tau = np.array(tau, dtype=float).reshape(3)
-        if not (math.isfinite(tau[0]) and math.isfinite(tau[1]) and math.isfinite(tau[2])):
+        t = np.array(tau, dtype=float).reshape(3)
+        tx, ty, tn = t.tolist()
+        if not (math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tn)):
             status |= Status.INPUT_REJECTED
-            tau = self.state.tau.copy()
-        limit = self._tau_limit
-        if np.any(np.abs(tau) > limit):
+            t = self._tau.copy()
+            tx, ty, tn = t.tolist()
+        lx, ly, ln = self._tau_limit
+        if abs(tx) > lx or abs(ty) > ly or abs(tn) > ln:
             status |= Status.INPUT_CLAMPED
-            tau = np.clip(tau, -limit, limit)
-        if f.all():
+            t = np.array([min(max(tx, -lx), lx), min(max(ty, -ly), ly), min(max(tn, -ln), ln)])
+        if f is not None and np.count_nonzero(f) == m:
             status |= Status.ALL_FAULTED
 
         bounds = self.sample_bounds(f, dt)
-        alpha_prev = alpha_k = self.state.alpha
+        alpha_prev = self._z[m:]
         lin = self._lin  # at alpha_prev, computed when the previous sample finished
-        u_k = np.clip(self.state.u, bounds.u_lo, bounds.u_hi)
+        z_k = np.minimum(np.maximum(self._z, bounds.lo), bounds.hi)
         iterations = 0
         solver_status = "not_run"
         for it in range(self.sqp_iterations):
             if it > 0:
-                lin = Linearisation.at(v, alpha_k)
-            res = sqp_step(v, self.weights, self.backend, tau, lin, u_k, alpha_prev, bounds)
+                lin = Linearisation.at(v, z_k[m:])
+            res = self._sqp(t, lin, z_k, alpha_prev, bounds)
             iterations += res.qp.iterations
             solver_status = res.qp.status
             if not res.qp.ok:
                 status |= Status.SOLVER_FALLBACK
                 break
-            converged = float(np.abs(res.alpha - alpha_k).max()) < 1e-12 and float(
-                np.abs(res.u - u_k).max()
-            ) < 1e-9 * float(self._tau_bound[0])
-            alpha_k, u_k = res.alpha, res.u
-            if converged:
+            moved = self.sqp_iterations > 1 and float(np.abs(res.z - z_k).max())
+            z_k = res.z
+            if self.sqp_iterations > 1 and moved < 1e-12 * float(self._z_max.max()):
                 break
 
-        lin = Linearisation.at(v, alpha_k)
-        achieved = lin.b @ u_k
-        slack = tau - achieved
-        if np.any(np.abs(slack) > SATURATION_FRACTION * self._tau_bound):
+        u, alpha = z_k[:m], z_k[m:]
+        lin = Linearisation.at(v, alpha)
+        achieved = lin.b @ u
+        slack = t - achieved
+        sx, sy, sn = slack.tolist()
+        lx, ly, ln = self._saturation
+        if abs(sx) > lx or abs(sy) > ly or abs(sn) > ln:
             status |= Status.SATURATED
-        self.state = AllocatorState(lin.alpha, u_k, tau)
-        self._lin = lin
+        self._z, self._tau, self._lin = z_k, t, lin
         return Allocation(
-            u=u_k.copy(),
-            alpha=lin.alpha.copy(),
+            u=u.copy(),
+            alpha=alpha.copy(),
             tau=achieved,
             slack=slack,
-            power=power(u_k, v.k),
+            power=power(u, v.k),
             det_bbt=lin.det,
             status=status,
             solver_status=solver_status,

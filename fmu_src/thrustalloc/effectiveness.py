@@ -39,20 +39,6 @@ def columns(alpha: Array, x: Array, y: Array) -> tuple[Array, Array]:
     return b, db
 
 
-def _adjugate3(m: Array) -> Array:
-    """Adjugate of a symmetric 3 x 3 matrix; well defined (and non-zero) where m is singular."""
-    a, b, c = m[0, 0], m[0, 1], m[0, 2]
-    d, e = m[1, 1], m[1, 2]
-    f = m[2, 2]
-    return np.array(
-        [
-            [d * f - e * e, c * e - b * f, b * e - c * d],
-            [c * e - b * f, a * f - c * c, b * c - a * e],
-            [b * e - c * d, b * c - a * e, a * d - b * b],
-        ]
-    )
-
-
 def manipulability(alpha: Array, x: Array, y: Array) -> tuple[float, Array]:
     """det(B B^T) and its analytic gradient with respect to alpha.
 
@@ -60,16 +46,20 @@ def manipulability(alpha: Array, x: Array, y: Array) -> tuple[float, Array]:
     so d det/d(alpha_i) = 2 b_i^T adj(M) b_i'. The adjugate form stays exact at singular M, where
     det(M) M^{-1} is undefined.
     """
-    return manipulability_of(*columns(alpha, x, y))
-
-
-def manipulability_of(b: Array, db: Array) -> tuple[float, Array]:
-    """det(B B^T) and its gradient from B and dB/d(alpha) already computed."""
-    mm = b @ b.T
-    adj = _adjugate3(mm)
-    det = float(mm[0] @ adj[:, 0])
-    grad = 2.0 * (b * (adj @ db)).sum(axis=0)
+    det, grad, _ = manipulability_of(*columns(alpha, x, y))
     return det, grad
+
+
+def manipulability_of(b: Array, db: Array) -> tuple[float, Array, float]:
+    """det(B B^T), its gradient and tr(B B^T), from B and dB/d(alpha) already computed."""
+    (a, bb, c), (_, d, e), (_, _, f) = (b @ b.T).tolist()
+    c00, c01, c02 = d * f - e * e, c * e - bb * f, bb * e - c * d
+    c11, c12, c22 = a * f - c * c, bb * c - a * e, a * d - bb * bb
+    det = a * c00 + bb * c01 + c * c02
+    adj2 = np.array([[c00, c01, c02], [c01, c11, c12], [c02, c12, c22]])
+    adj2 *= 2.0
+    grad = (b * (adj2 @ db)).sum(axis=0)
+    return det, grad, a + d + f
 
 
 def manipulability_hessian(alpha: Array, x: Array, y: Array, h: float = 1e-6) -> Array:

@@ -8,8 +8,8 @@ silent or loose:
 - W'' is infinite at u = 0: see cost.power_curvature.
 - With more than one iteration per sample the azimuth term stays (alpha - alpha_prev)' Omega (...) about
   the previous *sample*, and the rate bounds stay relative to it: iterations refine, they do not add rate.
-- The QP is scaled (x = S x~ with S = diag(1/sqrt(H)), unit-norm equality rows) so every backend sees
-  H = I and O(1) rows whatever the vessel's units; the slack keeps it always feasible.
+- The QP is scaled (x = S x~ with S = diag(1/sqrt(H))) so every backend sees H = I whatever the
+  vessel's units; the slack keeps it always feasible.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from .cost import power_curvature, power_gradient, singularity_gradient
+from .cost import PowerModel, singularity_gradient
 from .effectiveness import columns, manipulability, manipulability_hessian, manipulability_of
 from .qp import QPBackend, QPProblem, QPSolution
 from .vessel import Vessel, Weights
@@ -29,12 +29,30 @@ Array = NDArray[np.float64]
 
 @dataclass
 class SampleBounds:
-    """Absolute bounds on u and alpha for one sample: limits, rates and faults already intersected."""
+    """Absolute bounds on z = (u, alpha) for one sample: limits, rates and faults already intersected."""
 
-    u_lo: Array
-    u_hi: Array
-    a_lo: Array
-    a_hi: Array
+    lo: Array  # (2m,)
+    hi: Array  # (2m,)
+
+    @property
+    def m(self) -> int:
+        return self.lo.size // 2
+
+    @property
+    def u_lo(self) -> Array:
+        return self.lo[: self.m]
+
+    @property
+    def u_hi(self) -> Array:
+        return self.hi[: self.m]
+
+    @property
+    def a_lo(self) -> Array:
+        return self.lo[self.m :]
+
+    @property
+    def a_hi(self) -> Array:
+        return self.hi[self.m :]
 
 
 @dataclass
@@ -50,18 +68,18 @@ class Linearisation:
     db: Array
     det: float
     det_grad: Array
+    trace: float  # tr(B B^T); det <= (trace/3)^3 gives det its natural scale
 
     @classmethod
     def at(cls, vessel: Vessel, alpha: Array) -> Linearisation:
         b, db = columns(alpha, vessel.x, vessel.y)
-        det, grad = manipulability_of(b, db)
-        return cls(alpha, b, db, det, grad)
+        det, grad, trace = manipulability_of(b, db)
+        return cls(alpha, b, db, det, grad, trace)
 
 
 @dataclass
 class StepResult:
-    alpha: Array
-    u: Array
+    z: Array  # (u, alpha), inside the sample's bounds
     qp: QPSolution
 
 
@@ -75,81 +93,84 @@ def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bound
     thrusters that may move), so the QP starts down the slope. Deterministic: the eigenvector's sign is
     fixed so that its largest component is positive.
     """
-    if weights.rho == 0.0:
-        return np.zeros(vessel.m)
     det, grad = lin.det, lin.det_grad
-    step = 0.5 * (bounds.a_hi - bounds.a_lo)
-    scale = (float(np.einsum("ij,ij->", lin.b, lin.b)) / 3.0) ** 3  # det <= (tr BB'/3)^3
-    if det < 1e-9 * scale and float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
-        movable = step > 0
-        hess = manipulability_hessian(lin.alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
-        _, vecs = np.linalg.eigh(hess)
-        v = np.zeros(vessel.m)
-        v[movable] = vecs[:, -1]
-        if v[np.argmax(np.abs(v))] < 0:
-            v = -v
-        probe = np.clip(lin.alpha + step * v / np.abs(v).max(), bounds.a_lo, bounds.a_hi)
-        det, grad = manipulability(probe, vessel.x, vessel.y)
+    scale = (lin.trace / 3.0) ** 3
+    if det < 1e-9 * scale:
+        step = 0.5 * (bounds.a_hi - bounds.a_lo)
+        if float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
+            movable = step > 0
+            hess = manipulability_hessian(lin.alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
+            _, vecs = np.linalg.eigh(hess)
+            v = np.zeros(vessel.m)
+            v[movable] = vecs[:, -1]
+            if v[np.argmax(np.abs(v))] < 0:
+                v = -v
+            probe = np.clip(lin.alpha + step * v / np.abs(v).max(), bounds.a_lo, bounds.a_hi)
+            det, grad = manipulability(probe, vessel.x, vessel.y)
     return singularity_gradient(det, grad, weights.rho, weights.epsilon)
 
 
-def build_qp(
-    vessel: Vessel,
-    weights: Weights,
-    tau: Array,
-    lin: Linearisation,
-    u_k: Array,
-    alpha_prev: Array,
-    bounds: SampleBounds,
-) -> tuple[QPProblem, Array]:
-    """QP (8)-(12) at (alpha_k = lin.alpha, u_k), scaled; returns the problem and S (x = S x~)."""
-    m = vessel.m
-    omega = np.asarray(weights.omega)
-    alpha_k = lin.alpha
-    h = np.concatenate([
-        power_curvature(u_k, vessel.k, weights.power_smoothing), 2.0 * omega, 2.0 * np.asarray(weights.Q)
-    ])
-    f = np.concatenate([
-        power_gradient(u_k, vessel.k),
-        2.0 * omega * (alpha_k - alpha_prev) + penalty_gradient(vessel, weights, lin, bounds),
-        np.zeros(3),
-    ])
-    s = 1.0 / np.sqrt(h)
-    a_eq = np.empty((3, 2 * m + 3))
-    a_eq[:, :m] = lin.b * s[:m]
-    a_eq[:, m : 2 * m] = lin.db * (u_k * s[m : 2 * m])  # d(B u)/d(alpha), constraint (9)
-    a_eq[:, 2 * m :] = np.diag(s[2 * m :])
-    row = 1.0 / np.sqrt(np.einsum("ij,ij->i", a_eq, a_eq))
-    a_eq *= row[:, None]
-    b_eq = (tau - lin.b @ u_k) * row
-    inf = np.full(3, np.inf)
-    lb = np.concatenate([bounds.u_lo - u_k, bounds.a_lo - alpha_k, -inf]) / s
-    ub = np.concatenate([bounds.u_hi - u_k, bounds.a_hi - alpha_k, inf]) / s
-    return QPProblem(h=np.ones(2 * m + 3), f=f * s, a_eq=a_eq, b_eq=b_eq, lb=lb, ub=ub), s
+class SqpStep:
+    """One SQP iteration for one vessel: build QP (8)-(12) at (alpha_k, u_k), solve, recover.
 
+    Everything that depends only on the vessel and the weights is computed once (set_weights); the
+    per-sample work is a few dozen small vector operations into reused buffers, plus the solve.
+    """
 
-def sqp_step(
-    vessel: Vessel,
-    weights: Weights,
-    backend: QPBackend,
-    tau: Array,
-    lin: Linearisation,
-    u_k: Array,
-    alpha_prev: Array,
-    bounds: SampleBounds,
-) -> StepResult:
-    """Build, solve, recover. On a failed solve it returns the (bounded) linearisation point."""
-    problem, s = build_qp(vessel, weights, tau, lin, u_k, alpha_prev, bounds)
-    sol = backend.solve(problem)
-    m = vessel.m
-    if sol.ok:
-        x = sol.x * s
-        u, alpha = u_k + x[:m], lin.alpha + x[m : 2 * m]
-    else:
-        u, alpha = u_k, lin.alpha
-    # The one place every limit is enforced: whatever the solver's tolerance, the result is inside.
-    return StepResult(
-        alpha=np.clip(alpha, bounds.a_lo, bounds.a_hi),
-        u=np.clip(u, bounds.u_lo, bounds.u_hi),
-        qp=sol,
-    )
+    def __init__(self, vessel: Vessel, weights: Weights, backend: QPBackend) -> None:
+        self.vessel = vessel
+        self.backend = backend
+        m = vessel.m
+        n = 2 * m + 3
+        ones = np.ones(n)
+        ones.setflags(write=False)  # constant: backends may cache what they derive from it
+        self._s = np.empty(n)
+        self._a = np.zeros((3, n))
+        inf = np.full(n, np.inf)
+        self._problem = QPProblem(h=ones, f=np.zeros(n), a_eq=self._a, b_eq=np.zeros(3), lb=-inf, ub=inf.copy())
+        self.set_weights(weights)
+
+    def set_weights(self, weights: Weights) -> None:
+        m = self.vessel.m
+        self.weights = weights
+        self._power = PowerModel(self.vessel.k, weights.power_smoothing)
+        self._two_omega = 2.0 * np.asarray(weights.omega, dtype=float)
+        # The azimuth and slack variables' scaling is constant: their curvatures 2 Omega and 2 Q are.
+        self._s[m : 2 * m] = 1.0 / np.sqrt(self._two_omega)
+        self._s[2 * m :] = 1.0 / np.sqrt(2.0 * np.asarray(weights.Q, dtype=float))
+        self._a[:, 2 * m :] = np.diag(self._s[2 * m :])
+
+    @property
+    def scaling(self) -> Array:
+        """S in x = S x~ for the problem last built."""
+        return self._s
+
+    def build(
+        self, tau: Array, lin: Linearisation, z_k: Array, alpha_prev: Array, bounds: SampleBounds
+    ) -> QPProblem:
+        """The scaled QP at (u_k, alpha_k) = z_k (lin is evaluated at alpha_k)."""
+        v, w, m = self.vessel, self.weights, self.vessel.m
+        p = self._problem
+        s, f, a = self._s, p.f, self._a
+        u_k = z_k[:m]
+        s_u, s_a, s_z = s[:m], s[m : 2 * m], s[: 2 * m]
+        grad_u, s_u[:] = self._power.gradient_and_scale(u_k)
+        f[:m] = grad_u * s_u
+        pen = penalty_gradient(v, w, lin, bounds) if w.rho else 0.0
+        f[m : 2 * m] = (self._two_omega * (lin.alpha - alpha_prev) + pen) * s_a
+        a[:, :m] = lin.b * s_u
+        a[:, m : 2 * m] = lin.db * (u_k * s_a)  # d(B u)/d(alpha), constraint (9)
+        p.b_eq = tau - lin.b @ u_k
+        p.lb[: 2 * m] = (bounds.lo - z_k) / s_z
+        p.ub[: 2 * m] = (bounds.hi - z_k) / s_z
+        return p
+
+    def __call__(
+        self, tau: Array, lin: Linearisation, z_k: Array, alpha_prev: Array, bounds: SampleBounds
+    ) -> StepResult:
+        """Build, solve, recover. On a failed solve it returns the linearisation point (inside bounds)."""
+        sol = self.backend.solve(self.build(tau, lin, z_k, alpha_prev, bounds))
+        n = z_k.size
+        z = z_k + sol.x[:n] * self._s[:n] if sol.ok else z_k
+        # The one place every limit is enforced: whatever the solver's tolerance, the result is inside.
+        return StepResult(z=np.minimum(np.maximum(z, bounds.lo), bounds.hi), qp=sol)

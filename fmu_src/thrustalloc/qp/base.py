@@ -1,7 +1,7 @@
 """The QP every backend solves: min 1/2 x' diag(h) x + f' x  s.t.  A_eq x = b_eq,  lb <= x <= ub.
 
-The SQP layer hands over a problem already scaled so that h is ~1 and the rows of A_eq have unit norm,
-so any backend sees a well-conditioned problem whatever the vessel's units.
+The SQP layer hands over a problem whose variables are scaled so that h = 1 whatever the vessel's units.
+A backend may rely on nothing else: if its tolerances depend on row magnitudes (OSQP), it normalises.
 """
 
 from __future__ import annotations

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ctypes
+import math
 
 import daqp
 import numpy as np
@@ -17,21 +18,24 @@ class DaqpBackend:
     name = "daqp"
 
     def __init__(self) -> None:
-        self._n = -1
+        self._shape = (-1, -1)
         self._sense = np.zeros(0, dtype=ctypes.c_int)
+        self._h_src: np.ndarray | None = None
+        self._hess = np.zeros((0, 0))
 
     def solve(self, problem: QPProblem) -> QPSolution:
         n, p = problem.h.size, problem.b_eq.size
-        if n != self._n:
-            self._n = n
+        if (n, p) != self._shape:
+            self._shape = (n, p)
             # Simple bounds first (interpreted as bounds because b has more entries than A rows),
-            # then the equality rows of constraint (9).
+            # then the equality rows of constraint (9). DAQP does not write to this array.
             self._sense = np.concatenate([np.zeros(n), np.full(p, 5)]).astype(ctypes.c_int)
+        if problem.h is not self._h_src or problem.h.flags.writeable:
+            # A read-only h passed again is the same h: keep its dense matrix.
+            self._hess, self._h_src = np.diag(problem.h), problem.h
         bu = np.concatenate([problem.ub, problem.b_eq])
         bl = np.concatenate([problem.lb, problem.b_eq])
-        x, _fval, exitflag, info = daqp.solve(
-            np.diag(problem.h), problem.f, problem.a_eq, bu, bl, self._sense.copy()
-        )
-        x = np.asarray(x, dtype=float)
-        ok = exitflag == 1 and bool(np.all(np.isfinite(x)))
-        return QPSolution(x, ok, _EXIT.get(int(exitflag), f"exitflag {exitflag}"), int(info["iterations"]))
+        x, _fval, exitflag, info = daqp.solve(self._hess, problem.f, problem.a_eq, bu, bl, self._sense)
+        # One sum is non-finite iff any entry is: cheaper than isfinite().all() on the hot path.
+        ok = exitflag == 1 and math.isfinite(x.sum())
+        return QPSolution(x, ok, _EXIT.get(exitflag, f"exitflag {exitflag}"), info["iterations"])

@@ -1,9 +1,10 @@
 """OSQP (ADMM), set up once per problem size and then only updated each sample.
 
 Accuracy: OSQP stops on residuals relative to the data, so at default tolerances (1e-3) it can miss the
-azimuth-rate bound by degrees when force rows are in the 1e5 N range. The SQP layer's scaling makes all
-rows unit-sized, tolerances here are tight, and solution polishing recovers the exact active set;
-warm starting from the previous sample keeps the iteration count low.
+azimuth-rate bound by degrees when force rows are in the 1e5 N range. Here the equality rows are
+normalised to unit length (the variables already are, by the SQP layer), tolerances are tight, and
+solution polishing recovers the exact active set; warm starting from the previous sample keeps the
+iteration count low.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ class OsqpBackend:
     def __init__(self) -> None:
         self._solver: osqp.OSQP | None = None
         self._shape: tuple[int, int] = (-1, -1)
+        self._h = np.zeros(0)
 
     def _setup(self, problem: QPProblem) -> None:
         n, p = problem.h.size, problem.b_eq.size
@@ -46,6 +48,7 @@ class OsqpBackend:
         lo, up = self._bounds(problem)
         self._solver.setup(pmat, problem.f, a, lo, up, **SETTINGS)
         self._shape = (n, p)
+        self._h = problem.h.copy()
 
     @staticmethod
     def _a_values(problem: QPProblem) -> np.ndarray:
@@ -56,16 +59,24 @@ class OsqpBackend:
     def _bounds(problem: QPProblem) -> tuple[np.ndarray, np.ndarray]:
         return np.concatenate([problem.b_eq, problem.lb]), np.concatenate([problem.b_eq, problem.ub])
 
+    @staticmethod
+    def _normalised(problem: QPProblem) -> QPProblem:
+        row = 1.0 / np.linalg.norm(problem.a_eq, axis=1)
+        return QPProblem(
+            problem.h, problem.f, problem.a_eq * row[:, None], problem.b_eq * row, problem.lb, problem.ub
+        )
+
     def solve(self, problem: QPProblem) -> QPSolution:
+        problem = self._normalised(problem)
         if self._solver is None or self._shape != (problem.h.size, problem.b_eq.size):
             self._setup(problem)
         else:
             lo, up = self._bounds(problem)
             n = problem.h.size
-            self._solver.update(
-                q=problem.f, Ax=self._a_values(problem), l=lo, u=up,
-                Px=problem.h, Px_idx=np.arange(n),
-            )
+            if not np.array_equal(problem.h, self._h):
+                self._h = problem.h.copy()
+                self._solver.update(Px=self._h.copy(), Px_idx=np.arange(n))
+            self._solver.update(q=problem.f, Ax=self._a_values(problem), l=lo, u=up)
         assert self._solver is not None
         res = self._solver.solve()
         x = np.asarray(res.x, dtype=float)

@@ -1,0 +1,26 @@
+"""`thrustalloc` console command: the tools on top of the library."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(
+        prog="thrustalloc",
+        description="SQP thrust allocation with singularity avoidance (Johansen, Fossen, Berge).",
+    )
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    from . import bench, fmu_build, paper
+
+    for name, module in (("paper", paper), ("bench", bench), ("build-fmu", fmu_build)):
+        summary = (module.__doc__ or "").strip().splitlines()[0]
+        module.add_arguments(sub.add_parser(name, help=summary, description=module.__doc__))
+    args = parser.parse_args(argv)
+    return int(args.run(args) or 0)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
