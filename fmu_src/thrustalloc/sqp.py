@@ -83,31 +83,56 @@ class StepResult:
     qp: QPSolution
 
 
+ESCAPE_LOOKAHEAD = np.radians(10.0)  # how far ahead the escape compares candidate directions
+
+
 def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds) -> Array:
     """Gradient of rho/(eps + det(B B^T)) at alpha_k, with an escape from exactly singular points.
 
     At a singular configuration that is a stationary point of det (e.g. all azimuths equal in the paper's
     layout) the gradient is exactly zero: the penalty has its peak there, and a method that only sees the
-    first-order term never leaves. There we take the gradient one rate-limited step away along the
-    direction in which det grows fastest to second order (top eigenvector of its Hessian over the
-    thrusters that may move), so the QP starts down the slope. Deterministic: the eigenvector's sign is
-    fixed so that its largest component is positive.
+    first-order term never leaves. There we take the gradient one rate-limited step away along a
+    direction of positive curvature of det (eigenvectors of its Hessian over the thrusters that may
+    move). Directions that grow equally fast at second order can lead to very different configurations
+    (in the paper's layout one of them tops out at det ~ 6 m^2, another passes 1000 m^2), so each
+    candidate, with either sign, is compared by det a look-ahead distance away and the largest wins.
+    Deterministic for a given state.
     """
     det, grad = lin.det, lin.det_grad
     scale = (lin.trace / 3.0) ** 3
     if det < 1e-9 * scale:
         step = 0.5 * (bounds.a_hi - bounds.a_lo)
         if float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
-            movable = step > 0
-            hess = manipulability_hessian(lin.alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
-            _, vecs = np.linalg.eigh(hess)
-            v = np.zeros(vessel.m)
-            v[movable] = vecs[:, -1]
-            if v[np.argmax(np.abs(v))] < 0:
-                v = -v
-            probe = np.clip(lin.alpha + step * v / np.abs(v).max(), bounds.a_lo, bounds.a_hi)
+            direction = _escape_direction(vessel, lin.alpha, step > 0)
+            probe = np.clip(lin.alpha + step * direction, bounds.a_lo, bounds.a_hi)
             det, grad = manipulability(probe, vessel.x, vessel.y)
     return singularity_gradient(det, grad, weights.rho, weights.epsilon)
+
+
+def _escape_direction(vessel: Vessel, alpha: Array, movable: NDArray[np.bool_]) -> Array:
+    """Direction (max-norm 1) out of a singular point: see penalty_gradient.
+
+    Candidates: every positive-curvature eigenvector with both signs and, because the top eigenvalue is
+    often repeated (symmetric layouts) so LAPACK's basis of that plane is arbitrary, 24 directions
+    around the plane of the top two eigenvectors.
+    """
+    hess = manipulability_hessian(alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
+    vals, vecs = np.linalg.eigh(hess)
+    positive = vecs[:, vals > 1e-9 * max(float(np.abs(vals).max()), 1e-300)]
+    candidates = [sign * positive[:, j] for j in range(positive.shape[1]) for sign in (1.0, -1.0)]
+    if positive.shape[1] >= 2:
+        for theta in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
+            candidates.append(np.cos(theta) * positive[:, -1] + np.sin(theta) * positive[:, -2])
+    best, best_det = np.zeros(vessel.m), 0.0
+    for c in candidates:
+        d = np.zeros(vessel.m)
+        d[movable] = c
+        d /= np.abs(d).max()
+        ahead = np.clip(alpha + ESCAPE_LOOKAHEAD * d, vessel.alpha_min, vessel.alpha_max)
+        det_ahead = manipulability(ahead, vessel.x, vessel.y)[0]
+        if det_ahead > best_det:
+            best, best_det = d, det_ahead
+    return best
 
 
 class SqpStep:

@@ -1,0 +1,95 @@
+"""Command profiles for the harness, loaded from models/scenarios/*.toml (validated, errors name the field)."""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .vessel import MODELS_DIR, Vessel, VesselError
+
+Array = NDArray[np.float64]
+PAPER_SCENARIO = "paper_section5"
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    vessel: str
+    duration: float  # s
+    surge_fraction: float  # of sum(u_max)
+    sway: float  # N
+    yaw_start: float  # s
+    yaw_duration: float  # s
+    yaw_amplitude: float  # N m
+    yaw_shape: str
+    steady_window: float  # s
+    after_window: float  # s
+
+    def with_(self, **changes: Any) -> Scenario:
+        return replace(self, **changes)
+
+    def time(self, dt: float) -> Array:
+        return np.arange(round(self.duration / dt) + 1) * dt
+
+    def commands(self, vessel: Vessel, t: Array) -> Array:
+        """tau(t), shape (len(t), 3)."""
+        tau = np.zeros((t.size, 3))
+        tau[:, 0] = self.surge_fraction * float(np.sum(vessel.u_max))
+        tau[:, 1] = self.sway
+        phase = (t - self.yaw_start) / self.yaw_duration
+        on = (phase >= 0) & (phase <= 1)
+        lobe = 2.0 if self.yaw_shape == "sine" else 1.0
+        tau[on, 2] = self.yaw_amplitude * np.sin(lobe * math.pi * phase[on])
+        return tau
+
+
+def load_scenario(name_or_path: str | Path | None = None) -> Scenario:
+    p = Path(name_or_path or PAPER_SCENARIO)
+    path = p if p.suffix == ".toml" or p.exists() else MODELS_DIR / "scenarios" / f"{p.name}.toml"
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise VesselError(f"{path}: cannot read scenario file: {exc.strerror or exc}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise VesselError(f"{path}: not valid TOML: {exc}") from exc
+
+    def num(table: dict[str, Any], key: str, prefix: str = "", positive: bool = False) -> float:
+        v = table.get(key)
+        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
+            raise VesselError(f"{path}: {prefix}{key}: must be a finite number, got {v!r}")
+        if positive and v <= 0:
+            raise VesselError(f"{path}: {prefix}{key}: must be > 0, got {v!r}")
+        return float(v)
+
+    def table(key: str) -> dict[str, Any]:
+        v = data.get(key)
+        if not isinstance(v, dict):
+            raise VesselError(f"{path}: {key}: missing [{key}] table")
+        return v
+
+    yaw, metrics = table("yaw"), table("metrics")
+    shape = yaw.get("shape", "sine")
+    if shape not in ("sine", "half_sine"):
+        raise VesselError(f"{path}: yaw.shape: must be 'sine' or 'half_sine', got {shape!r}")
+    name, vessel = data.get("name"), data.get("vessel")
+    if not isinstance(name, str) or not isinstance(vessel, str):
+        raise VesselError(f"{path}: name/vessel: must be strings")
+    return Scenario(
+        name=name,
+        vessel=vessel,
+        duration=num(data, "duration", positive=True),
+        surge_fraction=num(data, "surge_fraction"),
+        sway=num(data, "sway"),
+        yaw_start=num(yaw, "start", "yaw."),
+        yaw_duration=num(yaw, "duration", "yaw.", positive=True),
+        yaw_amplitude=num(yaw, "amplitude", "yaw."),
+        yaw_shape=shape,
+        steady_window=num(metrics, "steady_window", "metrics.", positive=True),
+        after_window=num(metrics, "after_window", "metrics.", positive=True),
+    )
