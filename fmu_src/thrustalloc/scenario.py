@@ -1,4 +1,4 @@
-"""Command profiles for the harness, loaded from models/scenarios/*.toml (validated, errors name the field)."""
+"""Command profiles for the harness, from models/scenarios/*.toml (validated; errors name the field)."""
 
 from __future__ import annotations
 

@@ -152,7 +152,7 @@ class SqpStep:
         self._s = np.empty(n)
         self._a = np.zeros((3, n))
         inf = np.full(n, np.inf)
-        self._problem = QPProblem(h=ones, f=np.zeros(n), a_eq=self._a, b_eq=np.zeros(3), lb=-inf, ub=inf.copy())
+        self._problem = QPProblem(ones, np.zeros(n), self._a, np.zeros(3), lb=-inf, ub=inf.copy())
         self.set_weights(weights)
 
     def set_weights(self, weights: Weights) -> None:
