@@ -1,0 +1,517 @@
+"""FMI 2.0 co-simulation adapter (pythonfmu): maps FMI variables to `thrustalloc.Allocator`.
+
+It knows nothing of QPs: one doStep is one `Allocator.step(tau, faults, dt=step_size)`. The variable
+list is generated from the vessel by `interface()`, the single source for both this class (value
+references = list index) and the modelDescription written by `fmu_build`.
+
+pythonfmu's loader looks for the literal text `class <Name>(Fmi2Slave):` in the FMU's entry module, so
+the FMU ships a two-line entry module (written by `fmu_build`) that subclasses `ThrustAllocatorSlave`.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import traceback
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from pythonfmu.enums import Fmi2Causality, Fmi2Status, Fmi2Variability
+from pythonfmu.fmi2slave import Fmi2Slave
+from pythonfmu.variables import Boolean, Integer, Real, ScalarVariable
+
+from .allocator import Allocation, Allocator, AllocatorState, Status
+from .vessel import Vessel, load_vessel
+
+VESSEL_RESOURCE = "vessel.toml"
+STATE_MAGIC = "thrustalloc-fmu-state"
+STATE_VERSION = 1
+
+Kind = Literal["Real", "Integer", "Boolean"]
+Value = float | int | bool
+
+
+@dataclass(frozen=True)
+class Var:
+    """One FMI scalar variable; `key` is what the adapter uses internally to find it."""
+
+    name: str
+    kind: Kind
+    causality: Literal["input", "output", "parameter"]
+    variability: Literal["continuous", "discrete", "fixed", "tunable"]
+    description: str
+    key: tuple[str, int]  # (field, thruster index or axis or 0)
+    unit: str | None = None
+    display_unit: str | None = None
+    start: Value | None = None
+    # Outputs only: names of the knowns their initial value depends on (InitialUnknowns).
+    initial_deps: tuple[str, ...] = ()
+
+
+AXES = ("X", "Y", "N")
+AXIS_TEXT = ("surge force", "sway force", "yaw moment")
+AXIS_UNIT = ("N", "N", "N.m")
+# Units of the weights of criterion (3): J = W(u) + s'Qs + (da)'Omega(da) + rho/(eps + det(BB')).
+Q_UNIT = ("W/N2", "W/N2", "W/(N.m)2")
+
+# Fixed per-thruster parameters: (name, vessel attribute, unit, display unit, description).
+THRUSTER_PARAMS: tuple[tuple[str, str, str, str | None, str], ...] = (
+    ("x", "x", "m", None, "longitudinal position, forward of the origin"),
+    ("y", "y", "m", None, "lateral position, starboard of the origin"),
+    ("thrustMin", "u_min", "N", None, "lower thrust limit"),
+    ("thrustMax", "u_max", "N", None, "upper thrust limit"),
+    ("azimuthMin", "alpha_min", "rad", "deg", "lower limit of the azimuth sector"),
+    ("azimuthMax", "alpha_max", "rad", "deg", "upper limit of the azimuth sector"),
+    ("azimuthRateMax", "rate_max", "rad/s", "deg/s", "azimuth rate limit"),
+    ("powerCoefficient", "k", "W/N1.5", None, "k in the power model W = k |u|^1.5"),
+    ("azimuthInit", "alpha_init", "rad", "deg", "initial azimuth (clipped to the sector)"),
+    ("thrustInit", "u_init", "N", None, "initial thrust (clipped to the limits)"),
+)
+
+
+def interface(vessel: Vessel) -> list[Var]:
+    """All FMI variables of the FMU for this vessel, in value-reference order."""
+    w = vessel.weights
+    out: list[Var] = []
+    for j, ax in enumerate(AXES):
+        out.append(Var(f"tau.{ax}", "Real", "input", "continuous",
+                       f"Commanded generalised force: {AXIS_TEXT[j]} (body frame)", ("tau", j),
+                       unit=AXIS_UNIT[j], start=0.0))
+    for i, t in enumerate(vessel.thrusters):
+        out.append(Var(f"thruster[{i + 1}].fault", "Boolean", "input", "discrete",
+                       f"Thruster {i + 1} ({t.name}) faulted: true gives it zero thrust from this step on",
+                       ("fault", i), start=False))
+    for i, t in enumerate(vessel.thrusters):
+        p = f"thruster[{i + 1}]."
+        out.append(Var(p + "thrust", "Real", "output", "continuous",
+                       f"Thrust command of thruster {i + 1} ({t.name})", ("thrust", i), unit="N",
+                       initial_deps=(p + "thrustInit", p + "thrustMin", p + "thrustMax")))
+        out.append(Var(p + "azimuth", "Real", "output", "continuous",
+                       f"Azimuth command of thruster {i + 1} ({t.name})", ("azimuth", i), unit="rad",
+                       display_unit="deg",
+                       initial_deps=(p + "azimuthInit", p + "azimuthMin", p + "azimuthMax")))
+    for j, ax in enumerate(AXES):
+        out.append(Var(f"tauAchieved.{ax}", "Real", "output", "continuous",
+                       f"Achieved {AXIS_TEXT[j]} B(alpha) u of the last step (0 before the first)",
+                       ("achieved", j), unit=AXIS_UNIT[j]))
+    for j, ax in enumerate(AXES):
+        out.append(Var(f"slack.{ax}", "Real", "output", "continuous",
+                       f"Commanded minus achieved {AXIS_TEXT[j]} of the last step", ("slack", j),
+                       unit=AXIS_UNIT[j]))
+    out.append(Var("power", "Real", "output", "continuous",
+                   "Total thruster power sum k |u|^1.5 of the last step", ("power", 0), unit="W"))
+    out.append(Var("detBBT", "Real", "output", "continuous",
+                   "Manipulability det(B B^T) at the azimuths of the last step (0: singular)",
+                   ("det", 0), unit="m2"))
+    out.append(Var("status", "Integer", "output", "discrete",
+                   "Allocation status bits of the last step: 0 OK, 1 command not attained, 2 command "
+                   "clamped, 4 command not finite (last accepted used), 8 QP solver fallback (azimuths "
+                   "held), 16 all thrusters faulted", ("status", 0)))
+    out.append(Var("iterations", "Integer", "output", "discrete",
+                   "QP solver iterations of the last step", ("iterations", 0)))
+    for i, t in enumerate(vessel.thrusters):
+        for pname, attr, unit, disp, text in THRUSTER_PARAMS:
+            out.append(Var(f"thruster[{i + 1}].{pname}", "Real", "parameter", "fixed",
+                           f"Thruster {i + 1} ({t.name}, {t.kind}): {text}", (pname, i), unit=unit,
+                           display_unit=disp, start=float(getattr(vessel, attr)[i])))
+    for j in range(3):
+        out.append(Var(f"weights.Q[{j + 1}]", "Real", "parameter", "tunable",
+                       f"Weight of the {AXIS_TEXT[j]} slack (> 0)", ("Q", j), unit=Q_UNIT[j],
+                       start=float(w.Q[j])))
+    for i, t in enumerate(vessel.thrusters):
+        out.append(Var(f"weights.omega[{i + 1}]", "Real", "parameter", "tunable",
+                       f"Weight of the azimuth change of thruster {i + 1} ({t.name}) (> 0)", ("omega", i),
+                       unit="W/rad2", start=float(w.omega[i])))
+    out.append(Var("weights.rho", "Real", "parameter", "tunable",
+                   "Singularity-avoidance gain rho in rho/(epsilon + det(B B^T)) (>= 0)", ("rho", 0),
+                   unit="W.m2", start=float(w.rho)))
+    out.append(Var("weights.epsilon", "Real", "parameter", "tunable",
+                   "epsilon in rho/(epsilon + det(B B^T)) (> 0)", ("epsilon", 0), unit="m2",
+                   start=float(w.epsilon)))
+    out.append(Var("weights.powerSmoothing", "Real", "parameter", "tunable",
+                   "Thrust below which the power's curvature is taken as constant (> 0)",
+                   ("power_smoothing", 0), unit="N", start=float(w.power_smoothing)))
+    return out
+
+
+_OUTPUT_FIELDS = ("thrust", "azimuth", "achieved", "slack", "power", "det", "status", "iterations")
+_PYTHONFMU_TYPES: dict[Kind, type[ScalarVariable]] = {"Real": Real, "Integer": Integer, "Boolean": Boolean}
+_FLAG_TEXT = {
+    Status.SATURATED: "commanded tau not attainable: the slack output carries the shortfall",
+    Status.INPUT_CLAMPED: "commanded tau beyond what the thrusters can ever produce: clamped",
+    Status.INPUT_REJECTED: "commanded tau not finite: holding the last accepted command",
+    Status.SOLVER_FALLBACK: "QP solver failed: azimuths held, thrust kept within limits",
+    Status.ALL_FAULTED: "all thrusters faulted: zero thrust",
+}
+# Informational flags are logged as OK, the others as warnings.
+_WARNING_FLAGS = Status.INPUT_CLAMPED | Status.INPUT_REJECTED | Status.SOLVER_FALLBACK | Status.ALL_FAULTED
+
+
+class ThrustAllocatorSlave(Fmi2Slave):
+    """Thin adapter: FMI values in a flat list indexed by value reference, one Allocator per instance."""
+
+    author = "thrustalloc"
+    license = "MIT"
+
+    def __init__(self, **kwargs: Any) -> None:
+        super().__init__(**kwargs)
+        resources = kwargs.get("resources")
+        if not resources:
+            raise ValueError("the thrust-allocation FMU needs its resources folder (vessel.toml)")
+        self.file_vessel = load_vessel(Path(resources) / VESSEL_RESOURCE)
+        self.vessel = self.file_vessel
+        self.modelName = model_name(self.vessel)
+        self.description = f"Thrust allocation (SQP with singularity avoidance) for {self.vessel.description}"
+        self.variables = interface(self.vessel)
+        self._values: list[Value] = []
+        self._by_key: dict[tuple[str, int], int] = {}
+        for vr, var in enumerate(self.variables):
+            self._values.append(_initial_value(var))
+            self._by_key[var.key] = vr
+            self.register_variable(self._pythonfmu_variable(vr, var))
+        kinds = [v.kind for v in self.variables]
+        self._real_vrs = frozenset(i for i, k in enumerate(kinds) if k == "Real")
+        self._int_vrs = frozenset(i for i, k in enumerate(kinds) if k == "Integer")
+        self._bool_vrs = frozenset(i for i, k in enumerate(kinds) if k == "Boolean")
+        self._always_settable = frozenset(
+            i for i, v in enumerate(self.variables) if v.causality == "input" or v.variability == "tunable"
+        )
+        self._fixed_vrs = frozenset(i for i, v in enumerate(self.variables) if v.variability == "fixed")
+        self._tunable_vrs = frozenset(i for i, v in enumerate(self.variables) if v.variability == "tunable")
+        m = self.vessel.m
+        self._tau_vrs = [self._by_key["tau", j] for j in range(3)]
+        self._fault_vrs = [self._by_key["fault", i] for i in range(m)]
+        self._out = {f: [vr for vr, v in enumerate(self.variables) if v.key[0] == f] for f in _OUTPUT_FIELDS}
+        self.allocator = Allocator(self.vessel)
+        self._initialized = False
+        self._weights_dirty = False
+        self._last_status = Status.OK
+        self._last_faults = [False] * m
+        self._logged_step: float = self.vessel.sample_time
+        self._write_initial_outputs()
+
+    # --- pythonfmu plumbing -----------------------------------------------------------------------------
+    def _pythonfmu_variable(self, vr: int, var: Var) -> ScalarVariable:
+        cls = _PYTHONFMU_TYPES[var.kind]
+        return cls(
+            var.name,
+            causality=Fmi2Causality[var.causality],
+            variability=Fmi2Variability[var.variability],
+            description=var.description,
+            getter=lambda: self._values[vr],
+            setter=lambda value: self._set(vr, value),
+        )
+
+    def to_xml(self, model_options: dict[str, str] | None = None) -> Any:
+        """pythonfmu's builder calls this: the complete modelDescription (units, ModelStructure)."""
+        from .fmu_build import model_description_element
+
+        return model_description_element(self.file_vessel)
+
+    # Fast paths: the C++ wrapper calls these with lists; pythonfmu's own versions look each vr up in a dict.
+    def get_real(self, vrs: Sequence[int]) -> list[float]:
+        if not self._real_vrs.issuperset(vrs):
+            raise TypeError(f"not all of {list(vrs)} are Real variables")
+        v = self._values
+        return [v[r] for r in vrs]
+
+    def get_integer(self, vrs: Sequence[int]) -> list[int]:
+        if not self._int_vrs.issuperset(vrs):
+            raise TypeError(f"not all of {list(vrs)} are Integer variables")
+        v = self._values
+        return [v[r] for r in vrs]  # type: ignore[misc]
+
+    def get_boolean(self, vrs: Sequence[int]) -> list[bool]:
+        if not self._bool_vrs.issuperset(vrs):
+            raise TypeError(f"not all of {list(vrs)} are Boolean variables")
+        v = self._values
+        return [v[r] for r in vrs]  # type: ignore[misc]
+
+    def set_real(self, vrs: Sequence[int], values: Sequence[float]) -> None:
+        self._set_many(vrs, values, self._real_vrs, float)
+
+    def set_integer(self, vrs: Sequence[int], values: Sequence[int]) -> None:
+        self._set_many(vrs, values, self._int_vrs, int)
+
+    def set_boolean(self, vrs: Sequence[int], values: Sequence[bool]) -> None:
+        self._set_many(vrs, values, self._bool_vrs, bool)
+
+    def _set_many(
+        self,
+        vrs: Sequence[int],
+        values: Sequence[Value],
+        allowed: frozenset[int],
+        conv: Callable[[Any], Value],
+    ) -> None:
+        if not allowed.issuperset(vrs):
+            raise TypeError(f"not all of {list(vrs)} have the type of the values given")
+        if self._always_settable.issuperset(vrs):
+            v = self._values
+            for r, x in zip(vrs, values, strict=True):
+                v[r] = conv(x)
+            if not self._weights_dirty and not self._tunable_vrs.isdisjoint(vrs):
+                self._weights_dirty = True
+            return
+        for r, x in zip(vrs, values, strict=True):
+            self._set(r, conv(x))
+
+    def _set(self, vr: int, value: Value) -> None:
+        var = self.variables[vr]
+        if vr in self._always_settable or (vr in self._fixed_vrs and not self._initialized):
+            self._values[vr] = value
+            self._weights_dirty |= vr in self._tunable_vrs
+            return
+        # FMI would answer fmi2Error; pythonfmu can only raise (fmi2Fatal), so refuse loudly and go on.
+        when = "after initialization" if var.variability == "fixed" else ""
+        self.log(f"{var.name} ({var.causality}, {var.variability}) cannot be set {when}; ignored",
+                 Fmi2Status.error)
+
+    # --- FMI life cycle ---------------------------------------------------------------------------------
+    def exit_initialization_mode(self) -> None:
+        vessel = self._vessel_from_parameters()
+        if vessel != self.vessel:
+            self.vessel = vessel
+            self.allocator = Allocator(vessel)
+        self._apply_weights(initial=True)
+        self._reset_allocator()
+        self._initialized = True
+
+    def do_step(self, current_time: float, step_size: float) -> bool:
+        if not (math.isfinite(step_size) and step_size > 0.0):
+            self.log(f"t={current_time:g}: step size {step_size!r} refused: must be finite and > 0",
+                     Fmi2Status.error)
+            return False
+        if abs(step_size - self._logged_step) > 1e-9 * self._logged_step:
+            # Not an error: the allocator scales its rate limits by the actual step (dt = step size);
+            # logged once per change (hosts accumulating time in floating point jitter by an ulp).
+            ts = self.vessel.sample_time
+            rel = "equals" if abs(step_size - ts) <= 1e-9 * ts else "differs from"
+            self.log(f"t={current_time:g}: step size {step_size:.17g} s {rel} the vessel's sample time "
+                     f"{ts:g} s: azimuth and thrust rate limits scaled to the step")
+            self._logged_step = step_size
+        if self._weights_dirty:
+            self._apply_weights()
+        v = self._values
+        tau = np.array([v[r] for r in self._tau_vrs], dtype=float)
+        faults = [bool(v[r]) for r in self._fault_vrs]
+        if faults != self._last_faults:
+            self._log_faults(current_time, faults)
+        try:
+            res = self.allocator.step(tau, np.array(faults, dtype=bool), dt=step_size)
+        except Exception:  # noqa: BLE001 - a co-simulation must go on: hold a safe command instead
+            self.log(f"t={current_time:g}: allocator failed, holding the previous command with faulted "
+                     f"thrusters at zero:\n{traceback.format_exc()}", Fmi2Status.error)
+            self._hold_safe(faults)
+            return True
+        self._write_outputs(res)
+        if res.status != self._last_status:
+            self._log_status(current_time, res)
+        return True
+
+    # --- FMU state --------------------------------------------------------------------------------------
+    # The state object handed to the host is the serialized bytes themselves: immutable, exact (JSON
+    # floats round-trip; NaN inputs are kept as NaN), and serialization is the identity.
+    def _get_fmu_state(self) -> bytes:
+        doc = {
+            "magic": STATE_MAGIC,
+            "version": STATE_VERSION,
+            "vessel": self.file_vessel.name,
+            "values": self._values,
+            "allocator": self.allocator.get_state().to_bytes().hex(),
+            "initialized": self._initialized,
+            "weights_dirty": self._weights_dirty,
+            "last_status": int(self._last_status),
+            "last_faults": self._last_faults,
+            "logged_step": self._logged_step,
+        }
+        return json.dumps(doc, allow_nan=True).encode("utf-8")
+
+    def _set_fmu_state(self, state: bytes) -> None:
+        doc = _parse_state(state)
+        if doc["vessel"] != self.file_vessel.name or len(doc["values"]) != len(self._values):
+            raise ValueError(f"FMU state is for vessel {doc['vessel']!r}, not {self.file_vessel.name!r}")
+        self._values = [_coerce(var, x) for var, x in zip(self.variables, doc["values"], strict=True)]
+        vessel = self._vessel_from_parameters()
+        if vessel != self.vessel:
+            self.vessel = vessel
+            self.allocator = Allocator(vessel)
+        self._apply_weights(initial=True)
+        self.allocator.set_state(AllocatorState.from_bytes(bytes.fromhex(doc["allocator"])))
+        self._initialized = bool(doc["initialized"])
+        self._weights_dirty = bool(doc["weights_dirty"])
+        self._last_status = Status(int(doc["last_status"]))
+        self._last_faults = [bool(x) for x in doc["last_faults"]]
+        self._logged_step = float(doc["logged_step"])
+
+    @staticmethod
+    def _fmu_state_to_bytes(state: bytes) -> bytes:
+        return state
+
+    @staticmethod
+    def _fmu_state_from_bytes(state: bytes) -> bytes:
+        _parse_state(state)
+        return bytes(state)
+
+    # --- mapping to the library -------------------------------------------------------------------------
+    def _param(self, name: str, i: int) -> float:
+        return float(self._values[self._by_key[name, i]])
+
+    def _vessel_from_parameters(self) -> Vessel:
+        """The file's vessel with the fixed parameters as set by the host (validated here: the file's
+        values were validated by the loader)."""
+        fv = self.file_vessel
+        thrusters = []
+        problems = []
+        for i, t in enumerate(fv.thrusters):
+            p = {name: self._param(name, i) for name, *_ in THRUSTER_PARAMS}
+            label = f"thruster[{i + 1}]"
+            bad = [n for n, x in p.items() if not math.isfinite(x)]
+            if bad:
+                problems.append(f"{label}.{bad[0]} must be finite")
+            elif not p["thrustMin"] <= p["thrustMax"]:
+                problems.append(f"{label}.thrustMin must be <= thrustMax")
+            elif not p["azimuthMin"] <= p["azimuthMax"]:
+                problems.append(f"{label}.azimuthMin must be <= azimuthMax")
+            elif not (p["azimuthRateMax"] >= 0 and p["powerCoefficient"] > 0):
+                problems.append(f"{label}: azimuthRateMax must be >= 0 and powerCoefficient > 0")
+            thrusters.append(replace(
+                t, x=p["x"], y=p["y"], u_min=p["thrustMin"], u_max=p["thrustMax"], alpha_min=p["azimuthMin"],
+                alpha_max=p["azimuthMax"], rate_max=p["azimuthRateMax"], k=p["powerCoefficient"],
+                alpha_init=p["azimuthInit"], u_init=p["thrustInit"],
+            ))
+        if problems:
+            msg = "invalid fixed parameters: " + "; ".join(problems)
+            self.log(msg, Fmi2Status.fatal)
+            raise ValueError(msg)
+        new = tuple(thrusters)
+        if new == fv.thrusters:
+            return fv
+        return Vessel(fv.name, fv.description, fv.sample_time, new, fv.weights, fv.source)
+
+    def _apply_weights(self, initial: bool = False) -> None:
+        m = self.vessel.m
+        q = tuple(self._param("Q", j) for j in range(3))
+        omega = tuple(self._param("omega", i) for i in range(m))
+        rho, eps, smooth = self._param("rho", 0), self._param("epsilon", 0), self._param("power_smoothing", 0)
+        ok = (all(math.isfinite(x) and x > 0 for x in (*q, *omega, eps, smooth))
+              and math.isfinite(rho) and rho >= 0)
+        self._weights_dirty = False
+        if not ok:
+            # Keep the weights in use and show them in the variables, so what is read is what is used.
+            w = self.allocator.weights
+            self.log(f"invalid weights (Q={q}, omega={omega}, rho={rho}, epsilon={eps}, powerSmoothing="
+                     f"{smooth}): need finite Q, omega, epsilon, powerSmoothing > 0 and rho >= 0; keeping "
+                     "the previous weights", Fmi2Status.error)
+            self._write_weights(w.Q, w.omega, w.rho, w.epsilon, w.power_smoothing)
+            return
+        w = self.allocator.weights
+        if (q, omega, rho, eps, smooth) != (w.Q, w.omega, w.rho, w.epsilon, w.power_smoothing) or initial:
+            self.allocator.set_weights(Q=q, omega=omega, rho=rho, epsilon=eps, power_smoothing=smooth)
+
+    def _write_weights(
+        self, q: Sequence[float], omega: Sequence[float], rho: float, eps: float, smooth: float
+    ) -> None:
+        v, k = self._values, self._by_key
+        for j in range(3):
+            v[k["Q", j]] = float(q[j])
+        for i, x in enumerate(omega):
+            v[k["omega", i]] = float(x)
+        v[k["rho", 0]], v[k["epsilon", 0]], v[k["power_smoothing", 0]] = float(rho), float(eps), float(smooth)
+
+    def _reset_allocator(self) -> None:
+        ves = self.vessel
+        self.allocator.reset(alpha=ves.alpha_init, u=ves.u_init)
+        st = self.allocator.get_state()
+        if not (np.array_equal(st.alpha, ves.alpha_init) and np.array_equal(st.u, ves.u_init)):
+            self.log("initial azimuths/thrusts outside the limits were clipped to them", Fmi2Status.warning)
+        self._write_initial_outputs()
+
+    def _write_initial_outputs(self) -> None:
+        st = self.allocator.get_state()
+        v, o = self._values, self._out
+        for i in range(self.vessel.m):
+            v[o["thrust"][i]] = float(st.u[i])
+            v[o["azimuth"][i]] = float(st.alpha[i])
+
+    def _write_outputs(self, res: Allocation) -> None:
+        v, o = self._values, self._out
+        for r, x in zip(o["thrust"], res.u.tolist(), strict=True):
+            v[r] = x
+        for r, x in zip(o["azimuth"], res.alpha.tolist(), strict=True):
+            v[r] = x
+        for r, x in zip(o["achieved"], res.tau.tolist(), strict=True):
+            v[r] = x
+        for r, x in zip(o["slack"], res.slack.tolist(), strict=True):
+            v[r] = x
+        v[o["power"][0]] = float(res.power)
+        v[o["det"][0]] = float(res.det_bbt)
+        v[o["status"][0]] = int(res.status)
+        v[o["iterations"][0]] = int(res.iterations)
+
+    def _hold_safe(self, faults: list[bool]) -> None:
+        """Previous azimuths and thrusts (within limits), faulted thrusters at zero; state unchanged."""
+        st = self.allocator.get_state()
+        ves = self.vessel
+        u = np.clip(st.u, ves.u_min, ves.u_max)
+        u[np.array(faults, dtype=bool)] = 0.0
+        v, o = self._values, self._out
+        for i in range(ves.m):
+            v[o["thrust"][i]] = float(u[i])
+            v[o["azimuth"][i]] = float(st.alpha[i])
+        status = Status.SOLVER_FALLBACK | (Status.ALL_FAULTED if all(faults) else Status.OK)
+        v[o["status"][0]] = int(status)
+        v[o["iterations"][0]] = 0
+        self._last_status = status
+
+    def _log_faults(self, t: float, faults: list[bool]) -> None:
+        for i, (old, new) in enumerate(zip(self._last_faults, faults, strict=True)):
+            if old != new:
+                name = self.vessel.thrusters[i].name
+                what = "faulted: zero thrust, azimuth held" if new else "recovered"
+                self.log(f"t={t:g}: thruster[{i + 1}] ({name}) {what}",
+                         Fmi2Status.warning if new else Fmi2Status.ok)
+        self._last_faults = faults
+
+    def _log_status(self, t: float, res: Allocation) -> None:
+        old, new = self._last_status, res.status
+        for flag, text in _FLAG_TEXT.items():
+            if flag in new and flag not in old:
+                detail = f" (solver status {res.solver_status})" if flag == Status.SOLVER_FALLBACK else ""
+                level = Fmi2Status.warning if flag & _WARNING_FLAGS else Fmi2Status.ok
+                self.log(f"t={t:g}: {text}{detail}", level)
+            elif flag in old and flag not in new:
+                self.log(f"t={t:g}: cleared: {text.split(':')[0]}")
+        self._last_status = new
+
+
+def model_name(vessel: Vessel) -> str:
+    """modelName and modelIdentifier: a C identifier, one per vessel (it names the FMU's binary)."""
+    ident = "".join(c if c.isalnum() or c == "_" else "_" for c in vessel.name)
+    return f"ThrustAllocator_{ident}"
+
+
+def _initial_value(var: Var) -> Value:
+    if var.start is not None:
+        return var.start
+    return {"Real": 0.0, "Integer": 0, "Boolean": False}[var.kind]
+
+
+def _coerce(var: Var, x: Any) -> Value:
+    if var.kind == "Real":
+        return float(x)
+    if var.kind == "Integer":
+        return int(x)
+    return bool(x)
+
+
+def _parse_state(state: bytes) -> dict[str, Any]:
+    try:
+        doc = json.loads(bytes(state).decode("utf-8"))
+    except (UnicodeDecodeError, ValueError) as exc:
+        raise ValueError("not a thrust-allocation FMU state") from exc
+    if not isinstance(doc, dict) or doc.get("magic") != STATE_MAGIC or doc.get("version") != STATE_VERSION:
+        raise ValueError("not a thrust-allocation FMU state (or from another version)")
+    return doc

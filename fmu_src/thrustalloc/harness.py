@@ -1,0 +1,399 @@
+"""Drive the built FMU with fmpy, and the bare library the same way, for comparison and benchmarking.
+
+    out = run_fmu(fmu_path, t, tau, faults)        # through FMI (fmpy's low-level FMU2Slave)
+    ref = run_library(load_vessel(), t, tau, faults)  # the same inputs through thrustalloc.Allocator
+    # out[k] == ref[k] for every key: u, alpha, tau, slack, power, det_bbt, status, iterations, time
+
+Time convention: the inputs of row k are applied at t[k] and held for the step to t[k+1] (the last
+step repeats the previous step size, or is the sample time for a single row); row k of every output is
+the allocation at the end of that step, time[k] = t[k] + h[k]. Steps within 1e-9 (relative) of the
+vessel's sample time are snapped to it exactly, so floating-point time grids do not perturb the rate
+limits on either side.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import re
+import statistics
+import tempfile
+import time as _time
+from collections.abc import Mapping
+from dataclasses import replace
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from .allocator import Allocator
+from .vessel import Vessel, load_vessel
+
+Array = NDArray[np.float64]
+Params = Mapping[str, float | bool | int]
+
+OUTPUT_KEYS = ("time", "u", "alpha", "tau", "slack", "power", "det_bbt", "status", "iterations")
+
+
+def step_sizes(t: ArrayLike, sample_time: float) -> Array:
+    tt = np.asarray(t, dtype=float).reshape(-1)
+    if tt.size == 0:
+        return np.zeros(0)
+    h = np.diff(tt, append=tt[-1] + (tt[-1] - tt[-2] if tt.size > 1 else sample_time))
+    h[np.abs(h - sample_time) <= 1e-9 * sample_time] = sample_time
+    return h
+
+
+def _inputs(
+    vessel_m: int, t: ArrayLike, tau: ArrayLike, faults: ArrayLike | None
+) -> tuple[Array, Array, NDArray[np.bool_]]:
+    tt = np.asarray(t, dtype=float).reshape(-1)
+    ta = np.asarray(tau, dtype=float).reshape(tt.size, 3)
+    fa = (np.zeros((tt.size, vessel_m), dtype=bool) if faults is None
+          else np.asarray(faults, dtype=bool).reshape(tt.size, vessel_m))
+    return tt, ta, fa
+
+
+def _empty(n: int, m: int) -> dict[str, Array]:
+    return {
+        "time": np.zeros(n), "u": np.zeros((n, m)), "alpha": np.zeros((n, m)), "tau": np.zeros((n, 3)),
+        "slack": np.zeros((n, 3)), "power": np.zeros(n), "det_bbt": np.zeros(n),
+        "status": np.zeros(n, dtype=np.int64), "iterations": np.zeros(n, dtype=np.int64),
+    }
+
+
+# --- the library side ----------------------------------------------------------------------------------
+
+_THRUSTER_ATTR = {
+    "x": "x", "y": "y", "thrustMin": "u_min", "thrustMax": "u_max", "azimuthMin": "alpha_min",
+    "azimuthMax": "alpha_max", "azimuthRateMax": "rate_max", "powerCoefficient": "k",
+    "azimuthInit": "alpha_init", "thrustInit": "u_init",
+}
+_WEIGHT_ATTR = {"rho": "rho", "epsilon": "epsilon", "powerSmoothing": "power_smoothing"}
+
+
+def library_allocator(vessel: Vessel, params: Params | None = None) -> Allocator:
+    """An Allocator configured as the FMU is by the same FMI parameter names (and initialised)."""
+    params = dict(params or {})
+    thrusters = list(vessel.thrusters)
+    q, omega = list(vessel.weights.Q), list(vessel.weights.omega)
+    scalars: dict[str, float] = {}
+    for name, value in params.items():
+        if mt := re.fullmatch(r"thruster\[(\d+)\]\.(\w+)", name):
+            i, field = int(mt[1]) - 1, mt[2]
+            changes: dict[str, Any] = {_THRUSTER_ATTR[field]: float(value)}
+            thrusters[i] = replace(thrusters[i], **changes)
+        elif mq := re.fullmatch(r"weights\.(Q|omega)\[(\d+)\]", name):
+            (q if mq[1] == "Q" else omega)[int(mq[2]) - 1] = float(value)
+        elif mw := re.fullmatch(r"weights\.(\w+)", name):
+            scalars[_WEIGHT_ATTR[mw[1]]] = float(value)
+        else:
+            raise KeyError(f"not a parameter of the FMU: {name}")
+    ves = Vessel(vessel.name, vessel.description, vessel.sample_time, tuple(thrusters), vessel.weights,
+                 vessel.source) if tuple(thrusters) != vessel.thrusters else vessel
+    alloc = Allocator(ves)
+    alloc.set_weights(Q=(q[0], q[1], q[2]), omega=tuple(omega), **scalars)
+    alloc.reset(alpha=ves.alpha_init, u=ves.u_init)
+    return alloc
+
+
+def run_library(
+    vessel: Vessel | str | Path | None,
+    t: ArrayLike,
+    tau: ArrayLike,
+    faults: ArrayLike | None = None,
+    params: Params | None = None,
+) -> dict[str, Array]:
+    """The same time series through the bare library; outputs as `run_fmu`."""
+    ves = vessel if isinstance(vessel, Vessel) else load_vessel(vessel)
+    alloc = library_allocator(ves, params)
+    tt, ta, fa = _inputs(ves.m, t, tau, faults)
+    h = step_sizes(tt, ves.sample_time)
+    out = _empty(tt.size, ves.m)
+    for k in range(tt.size):
+        r = alloc.step(ta[k], fa[k], dt=float(h[k]))
+        out["time"][k] = tt[k] + h[k]
+        out["u"][k], out["alpha"][k], out["tau"][k], out["slack"][k] = r.u, r.alpha, r.tau, r.slack
+        out["power"][k], out["det_bbt"][k] = r.power, r.det_bbt
+        out["status"][k], out["iterations"][k] = int(r.status), r.iterations
+    return out
+
+
+# --- the FMU side --------------------------------------------------------------------------------------
+
+_UNZIPPED: dict[Path, str] = {}
+# Log messages by instance name. One callbacks struct for the process: fmpy's native logger proxy
+# (which formats the variadic message) keeps a single global target.
+_LOGS: dict[str, list[tuple[int, str, str]]] = {}
+_CALLBACKS: list[Any] = []
+
+
+def _callbacks() -> Any:
+    if not _CALLBACKS:
+        from fmpy import calloc, free
+        from fmpy.fmi2 import (
+            fmi2CallbackAllocateMemoryTYPE,
+            fmi2CallbackFreeMemoryTYPE,
+            fmi2CallbackFunctions,
+            fmi2CallbackLoggerTYPE,
+        )
+        from fmpy.logging import addLoggerProxy
+
+        def log(_env: Any, name: bytes | None, status: int, cat: bytes | None, msg: bytes | None) -> None:
+            sink = _LOGS.get((name or b"").decode())
+            if sink is not None:
+                sink.append((int(status), (cat or b"").decode(), (msg or b"").decode()))
+
+        cb = fmi2CallbackFunctions()
+        cb.logger = fmi2CallbackLoggerTYPE(log)
+        cb.allocateMemory = fmi2CallbackAllocateMemoryTYPE(calloc)
+        cb.freeMemory = fmi2CallbackFreeMemoryTYPE(free)
+        addLoggerProxy(ctypes.byref(cb))
+        _CALLBACKS.append(cb)  # kept alive for the process: the FMUs hold pointers into it
+    return _CALLBACKS[0]
+
+
+def _unzipped(fmu_path: Path) -> str:
+    """Extract each FMU once per process (instances share the extracted folder, as importers do)."""
+    import fmpy
+
+    key = fmu_path.resolve()
+    if key not in _UNZIPPED:
+        _UNZIPPED[key] = fmpy.extract(str(key), tempfile.mkdtemp(prefix="thrustalloc_fmu_"))
+    return _UNZIPPED[key]
+
+
+class FmuInstance:
+    """One FMU instance behind fmpy's low-level FMU2Slave, value references and buffers prepared once."""
+
+    def __init__(
+        self,
+        fmu_path: str | Path,
+        instance_name: str = "thrustalloc",
+        params: Params | None = None,
+        start_time: float = 0.0,
+    ) -> None:
+        from fmpy import read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        self.path = Path(fmu_path)
+        unzip = _unzipped(self.path)
+        md = read_model_description(unzip)
+        self.model_description = md
+        self.vr = {v.name: v.valueReference for v in md.modelVariables}
+        self.types = {v.name: v.type for v in md.modelVariables}
+        self.m = sum(1 for v in md.modelVariables if v.name.endswith("].fault"))
+        assert md.defaultExperiment is not None and md.defaultExperiment.stepSize is not None
+        self.sample_time = float(md.defaultExperiment.stepSize)
+        self.logs: list[tuple[int, str, str]] = []
+
+        assert md.coSimulation is not None
+        self.fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
+                             modelIdentifier=md.coSimulation.modelIdentifier, instanceName=instance_name)
+        if instance_name in _LOGS:
+            raise ValueError(f"an instance named {instance_name!r} is open: names identify log messages")
+        _LOGS[instance_name] = self.logs
+        self.instance_name = instance_name
+        try:
+            self.fmu.instantiate(callbacks=_callbacks(), loggingOn=True)
+        except Exception as exc:
+            raise RuntimeError(f"instantiating {self.path.name} failed: {self.logs}") from exc
+        finally:
+            if self.fmu.component is None:
+                _LOGS.pop(instance_name, None)
+        self._prepare()
+        self.time = start_time
+        self._initialise(params, start_time)
+
+    def _prepare(self) -> None:
+        m, vr = self.m, self.vr
+
+        def arr(names: list[str]) -> Any:
+            return (ctypes.c_uint * len(names))(*[vr[n] for n in names])
+
+        self._in_tau = arr(["tau.X", "tau.Y", "tau.N"])
+        self._in_tau_val = (ctypes.c_double * 3)()
+        self._in_fault = arr([f"thruster[{i + 1}].fault" for i in range(m)])
+        self._in_fault_val = (ctypes.c_int * m)()
+        real_out = ([f"thruster[{i + 1}].thrust" for i in range(m)]
+                    + [f"thruster[{i + 1}].azimuth" for i in range(m)]
+                    + [f"tauAchieved.{a}" for a in "XYN"] + [f"slack.{a}" for a in "XYN"]
+                    + ["power", "detBBT"])
+        self._out_real = arr(real_out)
+        self._out_real_val = (ctypes.c_double * len(real_out))()
+        self._out_int = arr(["status", "iterations"])
+        self._out_int_val = (ctypes.c_int * 2)()
+        dll = self.fmu.dll
+        # The raw ctypes functions (fmpy set their argtypes): no per-call wrapping or array building.
+        self._set_real, self._set_bool = dll.fmi2SetReal, dll.fmi2SetBoolean
+        self._get_real, self._get_int = dll.fmi2GetReal, dll.fmi2GetInteger
+        self._do_step = dll.fmi2DoStep
+
+    def _initialise(self, params: Params | None, start_time: float) -> None:
+        self.fmu.setupExperiment(startTime=start_time)
+        self.fmu.enterInitializationMode()
+        if params:
+            self.set(params)
+        self.fmu.exitInitializationMode()
+
+    def set(self, values: Params) -> None:
+        """Set variables by name (parameters, or inputs outside the fast path)."""
+        for name, value in values.items():
+            kind = self.types[name]
+            if kind == "Real":
+                self.fmu.setReal([self.vr[name]], [float(value)])
+            elif kind == "Boolean":
+                self.fmu.setBoolean([self.vr[name]], [bool(value)])
+            elif kind == "Integer":
+                self.fmu.setInteger([self.vr[name]], [int(value)])
+            else:
+                raise TypeError(f"{name}: unsupported type {kind}")
+
+    def get(self, name: str) -> float | int | bool:
+        kind, vr = self.types[name], [self.vr[name]]
+        if kind == "Real":
+            return float(self.fmu.getReal(vr)[0])
+        if kind == "Boolean":
+            return bool(self.fmu.getBoolean(vr)[0])
+        return int(self.fmu.getInteger(vr)[0])
+
+    def step(self, tau: ArrayLike, faults: ArrayLike | None = None, h: float | None = None) -> int:
+        """Set the inputs, do one step from self.time; the fmi2Status of doStep (0 OK, 2 discard)."""
+        c = self.fmu.component
+        tv = self._in_tau_val
+        tv[0], tv[1], tv[2] = (float(x) for x in np.asarray(tau, dtype=float).reshape(3))
+        self._set_real(c, self._in_tau, 3, tv)
+        if faults is not None:
+            fv = self._in_fault_val
+            for i, f in enumerate(np.asarray(faults, dtype=bool).reshape(self.m)):
+                fv[i] = 1 if f else 0
+            self._set_bool(c, self._in_fault, self.m, fv)
+        hh = self.sample_time if h is None else float(h)
+        status = int(self._do_step(c, self.time, hh, 1))
+        if status == 0:
+            self.time += hh
+        return status
+
+    def read(self) -> tuple[list[float], list[int]]:
+        c = self.fmu.component
+        self._get_real(c, self._out_real, len(self._out_real), self._out_real_val)
+        self._get_int(c, self._out_int, 2, self._out_int_val)
+        return list(self._out_real_val), list(self._out_int_val)
+
+    def outputs(self) -> dict[str, Any]:
+        r, i = self.read()
+        m = self.m
+        return {
+            "u": np.array(r[:m]), "alpha": np.array(r[m : 2 * m]), "tau": np.array(r[2 * m : 2 * m + 3]),
+            "slack": np.array(r[2 * m + 3 : 2 * m + 6]), "power": r[2 * m + 6], "det_bbt": r[2 * m + 7],
+            "status": i[0], "iterations": i[1],
+        }
+
+    # FMU state: serialized bytes, so a state can also outlive the instance or move to another one.
+    def get_state(self) -> bytes:
+        st = self.fmu.getFMUstate()
+        try:
+            return bytes(self.fmu.serializeFMUstate(st))
+        finally:
+            self.fmu.freeFMUstate(st)
+
+    def set_state(self, data: bytes, time: float | None = None) -> None:
+        st = self.fmu.deSerializeFMUstate(data)
+        try:
+            self.fmu.setFMUstate(st)
+        finally:
+            self.fmu.freeFMUstate(st)
+        if time is not None:
+            self.time = time
+
+    def reset(self, params: Params | None = None, start_time: float = 0.0) -> None:
+        self.fmu.reset()
+        self.time = start_time
+        self._initialise(params, start_time)
+
+    def close(self) -> None:
+        try:
+            self.fmu.terminate()
+        finally:
+            # Not freeLibrary: other instances of the same FMU may still use the shared library.
+            self.fmu.fmi2FreeInstance(self.fmu.component)
+            _LOGS.pop(self.instance_name, None)
+
+    def __enter__(self) -> FmuInstance:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def run_fmu(
+    fmu_path: str | Path,
+    t: ArrayLike,
+    tau: ArrayLike,
+    faults: ArrayLike | None = None,
+    params: Params | None = None,
+) -> dict[str, Array]:
+    """Run a tau (N, 3) / faults (N, m) time series through the FMU with fmpy; arrays as `run_library`."""
+    t0 = float(np.asarray(t, dtype=float).reshape(-1)[0])
+    with FmuInstance(fmu_path, params=params, start_time=t0) as inst:
+        tt, ta, fa = _inputs(inst.m, t, tau, faults)
+        h = step_sizes(tt, inst.sample_time)
+        out = _empty(tt.size, inst.m)
+        for k in range(tt.size):
+            inst.time = float(tt[k])
+            status = inst.step(ta[k], fa[k], float(h[k]))
+            if status != 0:
+                raise RuntimeError(f"doStep at t={tt[k]} returned status {status}: {inst.logs[-3:]}")
+            o = inst.outputs()
+            out["time"][k] = tt[k] + h[k]
+            for key in ("u", "alpha", "tau", "slack", "power", "det_bbt", "status", "iterations"):
+                out[key][k] = o[key]
+    return out
+
+
+# --- benchmark -----------------------------------------------------------------------------------------
+
+
+def bench_fmu_overhead(
+    n: int = 2000, fmu_path: str | Path | None = None, vessel: str | Path | None = None
+) -> dict[str, float]:
+    """Per-step cost of one doStep through fmpy (set inputs, doStep, get outputs) next to the bare
+    `Allocator.step`, interleaved in one loop on the same inputs. Times in microseconds."""
+    from .fmu_build import build_fmu
+
+    with tempfile.TemporaryDirectory(prefix="thrustalloc_bench_") as tmp:
+        path = Path(fmu_path) if fmu_path is not None else build_fmu(vessel, tmp).fmu
+        ves = load_vessel(vessel)
+        alloc = library_allocator(ves)
+        # A slowly rotating command of moderate size: every step does real SQP work on both sides.
+        k = np.arange(n + 50)
+        bound = ves.tau_bound
+        tau = 0.3 * np.column_stack([bound[0] * np.cos(0.02 * k), bound[1] * np.sin(0.02 * k),
+                                     0.2 * bound[2] * np.sin(0.013 * k)])
+        faults = np.zeros(ves.m, dtype=bool)
+        lib_ns: list[int] = []
+        fmu_ns: list[int] = []
+        perf = _time.perf_counter_ns
+        with FmuInstance(path, instance_name="bench") as inst:
+            for j in range(k.size):
+                t0 = perf()
+                alloc.step(tau[j], faults)
+                t1 = perf()
+                inst.step(tau[j], faults)
+                inst.read()
+                t2 = perf()
+                if j >= 50:  # warm-up: imports, caches, branch predictors
+                    lib_ns.append(t1 - t0)
+                    fmu_ns.append(t2 - t1)
+    lib_us = np.array(lib_ns) / 1e3
+    fmu_us = np.array(fmu_ns) / 1e3
+    over = fmu_us - lib_us
+    return {
+        "n": float(n),
+        "library_median_us": float(np.median(lib_us)),
+        "library_p99_us": float(np.percentile(lib_us, 99)),
+        "fmu_median_us": float(np.median(fmu_us)),
+        "fmu_p99_us": float(np.percentile(fmu_us, 99)),
+        "overhead_median_us": float(statistics.median(over.tolist())),
+        "overhead_p99_us": float(np.percentile(over, 99)),
+    }
