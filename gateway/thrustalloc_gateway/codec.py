@@ -1,0 +1,268 @@
+"""Frame encoding and validation against the DBC: E2E CRC, alive counter, length, range.
+
+Decoding never raises on bad input: a frame is either a `Decoded` or a `Rejected` with a reason, so the
+loop counts it and moves on. Encoding takes physical values; the caller clamps setpoints first.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+from cantools.database.can import Database, Message
+
+from . import dbc as proto
+
+
+class Reason(enum.Enum):
+    UNKNOWN_ID = "unknown_id"
+    NOT_FOR_GATEWAY = "not_for_gateway"  # a known ID the gateway sends, seen from another node
+    ERROR_FRAME = "error_frame"
+    REMOTE_FRAME = "remote_frame"
+    WRONG_FORMAT = "wrong_format"  # extended ID or CAN FD where the DBC says classic 11-bit
+    WRONG_LENGTH = "wrong_length"
+    BAD_CHECKSUM = "bad_checksum"
+    REPEATED_COUNTER = "repeated_counter"
+    SKIPPED_COUNTER = "skipped_counter"
+    OUT_OF_RANGE = "out_of_range"
+    NON_FINITE = "non_finite"
+
+
+@dataclass(frozen=True)
+class Rejected:
+    reason: Reason
+    frame_id: int
+    detail: str = ""
+
+
+@dataclass(frozen=True)
+class Decoded:
+    name: str
+    frame_id: int
+    counter: int
+    values: dict[str, float]
+
+
+class DbcError(ValueError):
+    """The DBC cannot carry this gateway's protocol or this vessel's limits; the message says why."""
+
+
+@dataclass
+class E2EMessage:
+    msg: Message
+    data_id: int
+    crc_signal: str
+    counter_signal: str
+    payload: tuple[str, ...]  # signal names other than CRC and counter
+
+    @property
+    def frame_id(self) -> int:
+        return int(self.msg.frame_id)
+
+    def signal_range(self, name: str) -> tuple[float, float]:
+        sig = self.msg.get_signal_by_name(name)
+        lo = -math.inf if sig.minimum is None else float(sig.minimum)
+        hi = math.inf if sig.maximum is None else float(sig.maximum)
+        return lo, hi
+
+    def resolution(self, name: str) -> float:
+        return float(self.msg.get_signal_by_name(name).scale)
+
+    def encode(self, values: Mapping[str, float], counter: int) -> bytes:
+        data = dict(values)
+        data[self.crc_signal] = 0
+        data[self.counter_signal] = counter & 0xF
+        # strict: an out-of-range value raises here instead of wrapping silently on the bus.
+        raw = bytearray(self.msg.encode(data, scaling=True, strict=True, padding=False))
+        crc = compute_profile2_crc(bytes(raw), self.data_id)
+        assert crc is not None
+        raw[0] = crc
+        return bytes(raw)
+
+    def saturate(self, name: str, value: float) -> float:
+        """Clip into the signal's range (diagnostics only; setpoints are clamped to the vessel)."""
+        lo, hi = self.signal_range(name)
+        if not math.isfinite(value):
+            return hi if value > 0 else (lo if value < 0 else 0.0)
+        return min(max(value, lo), hi)
+
+
+def _e2e_message(db: Database, name: str) -> E2EMessage:
+    try:
+        msg = db.get_message_by_name(name)
+    except KeyError:
+        raise DbcError(
+            f"DBC has no message {name!r} (see thrustalloc_gateway.dbc for the protocol)"
+        ) from None
+    if msg.length != 8 or msg.is_extended_frame or msg.is_fd:
+        raise DbcError(f"DBC message {name}: must be a classic 8-byte frame with an 11-bit ID")
+    crc = [s for s in msg.signals if s.name.endswith("_CRC")]
+    cnt = [s for s in msg.signals if s.name.endswith("_Counter")]
+    if len(crc) != 1 or crc[0].start != 0 or crc[0].length != 8:
+        raise DbcError(f"DBC message {name}: needs one *_CRC signal in byte 0 (bits 0|8)")
+    if len(cnt) != 1 or cnt[0].start != 8 or cnt[0].length != 4:
+        raise DbcError(f"DBC message {name}: needs one *_Counter signal in bits 8|4 (E2E profile 2 layout)")
+    attrs = msg.dbc.attributes if msg.dbc is not None else {}
+    data_id = int(attrs["E2E_DataID"].value) if "E2E_DataID" in attrs else msg.frame_id & 0xFF
+    payload = tuple(s.name for s in msg.signals if s.name not in (crc[0].name, cnt[0].name))
+    return E2EMessage(msg, data_id, crc[0].name, cnt[0].name, payload)
+
+
+def _as_dict(decoded: object) -> dict[str, float]:
+    """cantools' decode result (typed as a union covering multiplexed/container messages) as numbers."""
+    assert isinstance(decoded, dict)
+    return {str(k): float(v) for k, v in decoded.items()}
+
+
+class CounterCheck:
+    """Alive-counter supervision per frame ID: a repeated counter is rejected; a jump is rejected and
+    resynchronises, so one lost frame costs one more frame, not the stream. The first frame after
+    `reset()` (start-up, or the stream having timed out) sets the reference and is accepted."""
+
+    def __init__(self) -> None:
+        self.last: int | None = None
+
+    def reset(self) -> None:
+        self.last = None
+
+    def check(self, counter: int) -> Reason | None:
+        last = self.last
+        self.last = counter
+        if last is None:
+            return None
+        if counter == last:
+            return Reason.REPEATED_COUNTER
+        if counter != (last + 1) & 0xF:
+            return Reason.SKIPPED_COUNTER
+        return None
+
+
+class Codec:
+    """The gateway's view of the DBC for a vessel with `m` thrusters."""
+
+    def __init__(self, db: Database, m: int, source: str = "<dbc>") -> None:
+        self.db = db
+        self.source = source
+        self.m = m
+        if m > proto.MAX_THRUSTERS:
+            raise DbcError(
+                f"{source}: the protocol carries at most {proto.MAX_THRUSTERS} thrusters, vessel has {m}"
+            )
+        try:
+            self.tau = _e2e_message(db, "TauCommand")
+            self.status = _e2e_message(db, "GatewayStatus")
+            self.diag = _e2e_message(db, "GatewayDiag")
+            self.slack = _e2e_message(db, "GatewaySlack")
+            self.timing = _e2e_message(db, "GatewayTiming")
+            self.setpoints = [_e2e_message(db, f"ThrusterSetpoint{i}") for i in range(1, m + 1)]
+            self.feedback = [_e2e_message(db, f"ThrusterFeedback{i}") for i in range(1, m + 1)]
+        except DbcError as exc:
+            raise DbcError(f"{source}: {exc}") from None
+        for e, sigs in (
+            [(self.tau, ("X", "Y", "N"))]
+            + [(s, ("Thrust", "Azimuth", "Active")) for s in self.setpoints]
+            + [(f, ("Fault",)) for f in self.feedback]
+        ):
+            missing = [n for n in sigs if n not in e.payload]
+            if missing:
+                raise DbcError(f"{source}: message {e.msg.name} lacks signal(s) {', '.join(missing)}")
+        # Frames the gateway consumes, by ID; the thruster index rides along for feedback.
+        self.rx: dict[int, tuple[E2EMessage, int]] = {self.tau.frame_id: (self.tau, -1)}
+        for i, f in enumerate(self.feedback):
+            self.rx[f.frame_id] = (f, i)
+        self.tx_ids = {e.frame_id for e in [self.status, self.diag, self.slack, self.timing, *self.setpoints]}
+        self.counters: dict[int, CounterCheck] = {fid: CounterCheck() for fid in self.rx}
+
+    @classmethod
+    def load(cls, path: str | Path, m: int) -> Codec:
+        try:
+            db = cantools.database.load_file(str(path), database_format="dbc", strict=True)
+        except FileNotFoundError:
+            raise DbcError(f"{path}: DBC file not found") from None
+        except Exception as exc:  # cantools raises several parser exception types
+            raise DbcError(f"{path}: cannot parse DBC: {exc}") from exc
+        assert isinstance(db, Database)
+        return cls(db, m, source=str(path))
+
+    # --- vessel consistency ----------------------------------------------------------------------------
+    def check_vessel(
+        self, u_min: list[float], u_max: list[float], a_min: list[float], a_max: list[float]
+    ) -> None:
+        """Raise DbcError unless every setpoint signal can carry its thruster's full range."""
+        problems = []
+        for i, sp in enumerate(self.setpoints):
+            for sig, lo, hi, unit in (
+                ("Thrust", u_min[i], u_max[i], "N"),
+                ("Azimuth", a_min[i], a_max[i], "rad"),
+            ):
+                slo, shi = sp.signal_range(sig)
+                if lo < slo or hi > shi:
+                    problems.append(
+                        f"{sp.msg.name}.{sig} spans [{slo:g}, {shi:g}] {unit} but thruster {i + 1} needs "
+                        f"[{lo:g}, {hi:g}] {unit}"
+                    )
+        if problems:
+            raise DbcError(
+                f"{self.source}: the DBC cannot represent the vessel's limits: "
+                + "; ".join(problems)
+                + " (widen the signals, e.g. `thrustalloc-gateway gen-dbc`)"
+            )
+
+    # --- receive ---------------------------------------------------------------------------------------
+    def decode(self, frame: can.Message) -> Decoded | Rejected:
+        fid = int(frame.arbitration_id)
+        if frame.is_error_frame:
+            return Rejected(Reason.ERROR_FRAME, fid)
+        if frame.is_remote_frame:
+            return Rejected(Reason.REMOTE_FRAME, fid)
+        entry = self.rx.get(fid)
+        if entry is None:
+            return Rejected(Reason.NOT_FOR_GATEWAY if fid in self.tx_ids else Reason.UNKNOWN_ID, fid)
+        e2e, _ = entry
+        if frame.is_extended_id or frame.is_fd:
+            return Rejected(Reason.WRONG_FORMAT, fid)
+        data = bytes(frame.data)
+        if len(data) != 8 or frame.dlc != 8:
+            return Rejected(Reason.WRONG_LENGTH, fid, f"{len(data)} bytes")
+        if compute_profile2_crc(data, e2e.data_id) != data[0]:
+            return Rejected(Reason.BAD_CHECKSUM, fid)
+        counter = data[1] & 0xF
+        # The counter is checked only on frames with a good CRC, so noise cannot desynchronise it.
+        bad_counter = self.counters[fid].check(counter)
+        if bad_counter is not None:
+            return Rejected(bad_counter, fid, f"counter {counter}")
+        return self._values(e2e, data, counter)
+
+    def _values(self, e2e: E2EMessage, data: bytes, counter: int) -> Decoded | Rejected:
+        fid = e2e.frame_id
+        try:
+            raw = _as_dict(e2e.msg.decode(data, decode_choices=False, scaling=True))
+        except Exception as exc:  # cantools decode errors on malformed payloads
+            return Rejected(Reason.WRONG_LENGTH, fid, str(exc))
+        values: dict[str, float] = {}
+        for name in e2e.payload:
+            v = float(raw[name])
+            if not math.isfinite(v):
+                return Rejected(Reason.NON_FINITE, fid, name)
+            lo, hi = e2e.signal_range(name)
+            if not lo <= v <= hi:
+                return Rejected(Reason.OUT_OF_RANGE, fid, f"{name}={v:g} outside [{lo:g}, {hi:g}]")
+            values[name] = v
+        return Decoded(e2e.msg.name, fid, counter, values)
+
+    def decode_any(self, frame_id: int, data: bytes) -> tuple[str, dict[str, float], bool]:
+        """Decode any DBC message (tools): name, values, whether its CRC is right."""
+        msg = self.db.get_message_by_frame_id(frame_id)
+        e2e = _e2e_message(self.db, msg.name)
+        vals = _as_dict(msg.decode(data, decode_choices=False, scaling=True))
+        ok = len(data) == 8 and compute_profile2_crc(data, e2e.data_id) == data[0]
+        return msg.name, {k: float(v) for k, v in vals.items()}, ok
+
+    def reset_counter(self, frame_id: int) -> None:
+        self.counters[frame_id].reset()

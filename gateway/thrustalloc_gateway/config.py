@@ -1,0 +1,165 @@
+"""Gateway configuration: a small TOML file (vessel, FMU, DBC, timing, log) with command-line overrides.
+
+Validated on load; every error names the file and the field. Relative paths are relative to the file.
+The CAN bus itself is not configured here but the python-can way (see `bus.py`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, fields, replace
+from pathlib import Path
+from typing import Any
+
+REPO_MODELS = Path(__file__).resolve().parents[2] / "models"
+DEFAULT_DBC = REPO_MODELS / "can" / "thrustalloc.dbc"
+TRIGGERS = ("tau", "fixed")
+ENGINES = ("fmu", "library")
+
+
+class ConfigError(ValueError):
+    """A configuration value is missing or wrong; the message names the file and the field."""
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    # Vessel name or TOML path. With engine "fmu" the FMU's own vessel is used and this, if set, must match.
+    vessel: str | None = None
+    fmu: Path | None = None  # the allocator FMU (thrustalloc build-fmu); required with engine "fmu"
+    dbc: Path = DEFAULT_DBC
+    engine: str = "fmu"  # "library" steps thrustalloc.Allocator directly (development only)
+    sample_time: float | None = None  # s; default the vessel's
+    tau_timeout_cycles: float = 3.0  # tau older than this many cycles -> safe state
+    trigger: str = "tau"  # "tau": a fresh tau frame starts the cycle; "fixed": cycles on the clock only
+    min_interval: float = 0.75  # trigger "tau": cycles at least this fraction of the period apart
+    grace: float = 0.25  # trigger "tau": wait this fraction of a period past the nominal time for tau
+    feedback_timeout_cycles: float = 0.0  # > 0: a thruster silent this long counts as faulted
+    log_file: Path | None = None  # python-can log (.asc/.blf/.log/.csv...) of all traffic
+    source: str = "<defaults>"
+
+    def with_overrides(self, **kw: Any) -> GatewayConfig:
+        """Apply command-line values (None = not given) and re-validate."""
+        given = {k: v for k, v in kw.items() if v is not None}
+        for k in ("fmu", "dbc", "log_file"):
+            if k in given:
+                given[k] = Path(given[k])
+        cfg = replace(self, **given)
+        validate(cfg, "command line" if given else self.source)
+        return cfg
+
+
+_TABLES: dict[str, dict[str, str]] = {
+    # toml table -> {toml key: dataclass field}
+    "": {"vessel": "vessel", "fmu": "fmu", "dbc": "dbc", "engine": "engine"},
+    "timing": {
+        "sample_time": "sample_time",
+        "tau_timeout_cycles": "tau_timeout_cycles",
+        "trigger": "trigger",
+        "min_interval": "min_interval",
+        "grace": "grace",
+    },
+    "feedback": {"timeout_cycles": "feedback_timeout_cycles"},
+    "log": {"file": "log_file"},
+}
+
+
+def load_config(path: str | Path | None) -> GatewayConfig:
+    if path is None:
+        return GatewayConfig()
+    p = Path(path)
+    try:
+        data = tomllib.loads(p.read_text(encoding="utf-8"))
+    except OSError as exc:
+        raise ConfigError(f"{p}: cannot read gateway config: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{p}: not valid TOML: {exc}") from None
+    return parse_config(data, source=str(p), base=p.parent)
+
+
+def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | None = None) -> GatewayConfig:
+    base = base or Path.cwd()
+    values: dict[str, Any] = {}
+    for table, keys in _TABLES.items():
+        section = data if table == "" else data.get(table, {})
+        if not isinstance(section, dict):
+            raise ConfigError(f"{source}: {table}: must be a table")
+        known = set(keys) | ({t for t in _TABLES if t} if table == "" else set())
+        for key in section:
+            if key not in known:
+                where = f"{table}.{key}" if table else key
+                raise ConfigError(f"{source}: {where}: unknown field (known: {', '.join(sorted(known))})")
+        for key, attr in keys.items():
+            if key in section:
+                values[attr] = (section[key], f"{table}.{key}" if table else key)
+    kw: dict[str, Any] = {}
+    types = {f.name: f.type for f in fields(GatewayConfig)}
+    for attr, (v, where) in values.items():
+        t = str(types[attr])
+        if "Path" in t:
+            if not isinstance(v, str) or not v:
+                raise ConfigError(f"{source}: {where}: must be a non-empty path string, got {v!r}")
+            kw[attr] = (base / v) if not Path(v).is_absolute() else Path(v)
+        elif "float" in t:
+            if isinstance(v, bool) or not isinstance(v, int | float):
+                raise ConfigError(f"{source}: {where}: must be a number, got {v!r}")
+            kw[attr] = float(v)
+        else:
+            if not isinstance(v, str) or not v:
+                raise ConfigError(f"{source}: {where}: must be a non-empty string, got {v!r}")
+            # A vessel given as a relative file path is relative to the config file, a bare name is not.
+            kw[attr] = (
+                str(base / v) if attr == "vessel" and v.endswith(".toml") and not Path(v).is_absolute() else v
+            )
+    cfg = GatewayConfig(source=source, **kw)
+    validate(cfg, source)
+    return cfg
+
+
+def validate(cfg: GatewayConfig, source: str) -> None:
+    def err(field: str, msg: str) -> ConfigError:
+        return ConfigError(f"{source}: {field}: {msg}")
+
+    def finite(v: float) -> bool:
+        return math.isfinite(v)
+
+    if cfg.engine not in ENGINES:
+        raise err("engine", f"must be one of {', '.join(ENGINES)}, got {cfg.engine!r}")
+    if cfg.trigger not in TRIGGERS:
+        raise err("timing.trigger", f"must be one of {', '.join(TRIGGERS)}, got {cfg.trigger!r}")
+    if cfg.sample_time is not None and not (finite(cfg.sample_time) and 1e-4 <= cfg.sample_time <= 10.0):
+        raise err("timing.sample_time", f"must be in [0.0001, 10] s, got {cfg.sample_time!r}")
+    if not (finite(cfg.tau_timeout_cycles) and cfg.tau_timeout_cycles >= 1.0):
+        raise err("timing.tau_timeout_cycles", f"must be >= 1, got {cfg.tau_timeout_cycles!r}")
+    if not (finite(cfg.min_interval) and 0.1 <= cfg.min_interval <= 1.0):
+        raise err(
+            "timing.min_interval", f"must be in [0.1, 1] (fraction of a period), got {cfg.min_interval!r}"
+        )
+    if not (finite(cfg.grace) and 0.0 <= cfg.grace <= 1.0):
+        raise err("timing.grace", f"must be in [0, 1] (fraction of a period), got {cfg.grace!r}")
+    if not (finite(cfg.feedback_timeout_cycles) and cfg.feedback_timeout_cycles >= 0.0):
+        raise err(
+            "feedback.timeout_cycles", f"must be >= 0 (0 disables), got {cfg.feedback_timeout_cycles!r}"
+        )
+    if cfg.log_file is not None and not cfg.log_file.suffix:
+        raise err(
+            "log.file", f"needs a suffix python-can knows (.asc, .blf, .log, .csv), got {str(cfg.log_file)!r}"
+        )
+
+
+def check_files(cfg: GatewayConfig) -> None:
+    """The files the gateway needs exist (checked at start-up, after overrides)."""
+    if not cfg.dbc.is_file():
+        raise ConfigError(f"{cfg.source}: dbc: file not found: {cfg.dbc}")
+    if cfg.engine == "fmu":
+        if cfg.fmu is None:
+            raise ConfigError(
+                f"{cfg.source}: fmu: not set; build one with "
+                f"`thrustalloc build-fmu {cfg.vessel or ''} -o build/fmu` "
+                'and pass --fmu or set fmu = "..." in the config'
+            )
+        if not cfg.fmu.is_file():
+            raise ConfigError(
+                f"{cfg.source}: fmu: file not found: {cfg.fmu} "
+                f"(build it with `thrustalloc build-fmu {cfg.vessel or ''} -o build/fmu`)"
+            )

@@ -1,0 +1,184 @@
+"""The gateway's CAN protocol, written as a DBC file (`models/can/thrustalloc.dbc` is this module's output).
+
+Every frame is 8 bytes, Intel byte order, and protected like AUTOSAR E2E profile 2: byte 0 is a CRC-8
+(polynomial 0x2F) over bytes 1..7 and the message's data ID (DBC attribute `E2E_DataID`), the low nibble
+of byte 1 is a 4-bit alive counter. Generating the file keeps the eight per-thruster messages identical
+and lets a vessel with wider limits get its own DBC (`thrustalloc-gateway gen-dbc`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+MAX_THRUSTERS = 8
+
+TAU_ID = 0x100
+STATUS_ID = 0x180
+DIAG_ID = 0x181
+SLACK_ID = 0x182
+TIMING_ID = 0x183
+SETPOINT_BASE = 0x200  # + thruster number (1-based)
+FEEDBACK_BASE = 0x280
+
+# Gateway states (GatewayStatus.State).
+STATE_CHOICES = {
+    0: "INIT",  # no valid tau received yet: safe state
+    1: "RUNNING",
+    2: "SAFE_TIMEOUT",  # tau older than the timeout: zero thrust, azimuth held
+    3: "BUS_RECOVERED",  # first cycle after the bus came back
+    4: "STOPPING",  # shutdown: final zero-thrust setpoints
+}
+
+
+@dataclass(frozen=True)
+class Scales:
+    """Resolution and range of the physical signals; the defaults cover the paper vessel with margin."""
+
+    force: float = 20.0  # N per bit, tau X/Y and slack X/Y
+    force_range: float = 640000.0  # N
+    moment: float = 250.0  # N m per bit
+    moment_range: float = 8.0e6  # N m
+    thrust: float = 10.0  # N per bit, setpoints and feedback
+    thrust_range: float = 320000.0  # N
+    azimuth: float = 1.0e-4  # rad per bit
+    azimuth_range: float = 3.2  # rad (> pi, so any sector inside [-pi, pi] fits)
+
+
+def _sig(
+    name: str, start: int, length: int, signed: bool, scale: float, lo: float, hi: float, unit: str, rx: str
+) -> str:
+    sign = "-" if signed else "+"
+    return f' SG_ {name} : {start}|{length}@1{sign} ({scale:g},0) [{lo:g}|{hi:g}] "{unit}" {rx}'
+
+
+def _e2e(prefix: str, rx: str) -> list[str]:
+    return [
+        _sig(f"{prefix}_CRC", 0, 8, False, 1, 0, 255, "", rx),
+        _sig(f"{prefix}_Counter", 8, 4, False, 1, 0, 15, "", rx),
+    ]
+
+
+def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None) -> str:
+    s = s or Scales()
+    if not 1 <= n_thrusters <= MAX_THRUSTERS:
+        raise ValueError(f"n_thrusters must be in 1..{MAX_THRUSTERS}, got {n_thrusters}")
+    fr, mr, tr, ar = s.force_range, s.moment_range, s.thrust_range, s.azimuth_range
+    out = ['VERSION "thrustalloc-gateway 1"', "", "NS_ :", "", "BS_:", "", "BU_: DP GW THR", ""]
+    msgs: list[tuple[int, str, str, list[str], str]] = []
+    msgs.append(
+        (
+            TAU_ID,
+            "TauCommand",
+            "DP",
+            _e2e("Tau", "GW")
+            + [
+                _sig("X", 16, 16, True, s.force, -fr, fr, "N", "GW"),
+                _sig("Y", 32, 16, True, s.force, -fr, fr, "N", "GW"),
+                _sig("N", 48, 16, True, s.moment, -mr, mr, "N.m", "GW"),
+            ],
+            "Commanded generalised force from the DP controller (surge, sway, yaw), body frame.",
+        )
+    )
+    msgs.append(
+        (
+            STATUS_ID,
+            "GatewayStatus",
+            "GW",
+            _e2e("Status", "DP")
+            + [
+                _sig("State", 12, 4, False, 1, 0, 15, "", "DP"),
+                _sig("AllocStatus", 16, 8, False, 1, 0, 255, "", "DP"),
+                _sig("Iterations", 24, 8, False, 1, 0, 255, "", "DP"),
+                _sig("RejectedFrames", 32, 16, False, 1, 0, 65535, "", "DP"),
+                _sig("MissedDeadlines", 48, 16, False, 1, 0, 65535, "", "DP"),
+            ],
+            "Heartbeat, sent every cycle after the setpoints. Counters wrap at 65536.",
+        )
+    )
+    msgs.append(
+        (
+            DIAG_ID,
+            "GatewayDiag",
+            "GW",
+            _e2e("Diag", "DP")
+            + [
+                _sig("ClampEvents", 16, 8, False, 1, 0, 255, "", "DP"),
+                _sig("BusRecoveries", 24, 8, False, 1, 0, 255, "", "DP"),
+                _sig("Power", 32, 16, False, 100, 0, 6553500, "W", "DP"),
+                _sig("DetBBT", 48, 16, False, 1, 0, 65535, "m^2", "DP"),
+            ],
+            "Allocation diagnostics: last-line clamps, bus recoveries, power, det(B B^T) (saturating).",
+        )
+    )
+    msgs.append(
+        (
+            SLACK_ID,
+            "GatewaySlack",
+            "GW",
+            _e2e("Slack", "DP")
+            + [
+                _sig("SlackX", 16, 16, True, s.force, -fr, fr, "N", "DP"),
+                _sig("SlackY", 32, 16, True, s.force, -fr, fr, "N", "DP"),
+                _sig("SlackN", 48, 16, True, s.moment, -mr, mr, "N.m", "DP"),
+            ],
+            "Commanded minus achieved tau (saturating).",
+        )
+    )
+    msgs.append(
+        (
+            TIMING_ID,
+            "GatewayTiming",
+            "GW",
+            _e2e("Timing", "DP")
+            + [
+                _sig("LatencyUs", 16, 16, False, 1, 0, 65535, "us", "DP"),
+                _sig("CycleUs", 32, 16, False, 1, 0, 65535, "us", "DP"),
+                _sig("TauAgeMs", 48, 16, False, 1, 0, 65535, "ms", "DP"),
+            ],
+            "Latency: tau frame receipt to last setpoint sent (0 if the cycle ran on its deadline).",
+        )
+    )
+    for i in range(1, n_thrusters + 1):
+        msgs.append(
+            (
+                SETPOINT_BASE + i,
+                f"ThrusterSetpoint{i}",
+                "GW",
+                _e2e(f"Sp{i}", "THR")
+                + [
+                    _sig("Active", 12, 1, False, 1, 0, 1, "", "THR"),
+                    _sig("Thrust", 16, 16, True, s.thrust, -tr, tr, "N", "THR"),
+                    _sig("Azimuth", 32, 16, True, s.azimuth, -ar, ar, "rad", "THR"),
+                ],
+                f"Setpoint of thruster {i}; Active=0 in the safe state (zero thrust, azimuth held).",
+            )
+        )
+    for i in range(1, n_thrusters + 1):
+        msgs.append(
+            (
+                FEEDBACK_BASE + i,
+                f"ThrusterFeedback{i}",
+                "THR",
+                _e2e(f"Fb{i}", "GW")
+                + [
+                    _sig("Fault", 12, 1, False, 1, 0, 1, "", "GW"),
+                    _sig("ThrustActual", 16, 16, True, s.thrust, -tr, tr, "N", "GW"),
+                    _sig("AzimuthActual", 32, 16, True, s.azimuth, -ar, ar, "rad", "GW"),
+                ],
+                f"Feedback of thruster {i}; Fault=1 removes it from the allocation.",
+            )
+        )
+    for fid, name, tx, sigs, _ in msgs:
+        out.append(f"BO_ {fid} {name}: 8 {tx}")
+        out.extend(sigs)
+        out.append("")
+    for fid, _, _, _, comment in msgs:
+        out.append(f'CM_ BO_ {fid} "{comment}";')
+    out.append('BA_DEF_ BO_ "E2E_DataID" INT 0 255;')
+    out.append('BA_DEF_DEF_ "E2E_DataID" 0;')
+    for fid, *_ in msgs:
+        # Distinct data IDs: a frame copied onto another ID fails its CRC.
+        out.append(f'BA_ "E2E_DataID" BO_ {fid} {(fid * 7 + 0x35) & 0xFF};')
+    choices = " ".join(f'{k} "{v}"' for k, v in STATE_CHOICES.items())
+    out.append(f"VAL_ {STATUS_ID} State {choices} ;")
+    return "\n".join(out) + "\n"

@@ -1,0 +1,458 @@
+"""The cyclic loop: receive and validate frames, step the allocator, send setpoints and status.
+
+Timing (see GATEWAY.md): with trigger "tau" a fresh valid tau frame starts the cycle at once, so the
+latency is the processing time; the clock is the deadline: if no tau arrives within a period (plus a
+grace), the cycle runs anyway, so setpoints go out at least once per period. Cycles are kept at least
+`min_interval` periods apart, so a flood of frames cannot step the allocator faster than it was
+validated for. With trigger "fixed" cycles run on the clock only.
+
+Safe state (no tau yet, tau too old, bus down): the allocator is stepped with every thruster faulted
+and tau = 0, which is exactly "zero thrust, azimuth held" *inside* the FMU too, so resuming starts from
+the state the thrusters were really sent.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from collections import Counter
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import can
+import numpy as np
+from numpy.typing import NDArray
+
+from . import dbc as proto
+from .bus import BusLink, describe, is_bus_down
+from .codec import Codec, Decoded, Reason, Rejected
+from .config import GatewayConfig
+from .stepper import Stepper
+from .watchdog import Watchdog
+
+log = logging.getLogger("thrustalloc_gateway")
+
+CAN_ERR_BUSOFF = 0x40  # linux/can/error.h: bus off, in the error frame's ID
+STATE_INIT, STATE_RUNNING, STATE_SAFE_TIMEOUT, STATE_BUS_RECOVERED, STATE_STOPPING = range(5)
+# A setpoint differing from the allocator's by less than this (relative to the range) is not a clamp.
+CLAMP_TOLERANCE = 1e-9
+# Interfaces that deliver a node's own transmissions back to it (udp_multicast loops multicast back).
+ECHOING_INTERFACES = {"udp_multicast"}
+
+
+@dataclass
+class Limits:
+    """Per-thruster limits the last line of defence enforces (from the vessel), intersected with the DBC."""
+
+    u_lo: NDArray[np.float64]
+    u_hi: NDArray[np.float64]
+    a_lo: NDArray[np.float64]
+    a_hi: NDArray[np.float64]
+    u_res: NDArray[np.float64]
+    a_res: NDArray[np.float64]
+
+
+@dataclass
+class Stats:
+    cycles: int = 0
+    tau_cycles: int = 0  # cycles started by a tau frame
+    rx_frames: int = 0
+    accepted: int = 0
+    rejected: Counter[str] = field(default_factory=Counter)
+    missed_deadlines: int = 0
+    clamp_events: int = 0
+    bus_failures: int = 0
+    bus_recoveries: int = 0
+    tx_errors: int = 0
+    safe_cycles: int = 0
+    echoes: int = 0  # own frames looped back by the interface: ignored, not rejected
+
+    @property
+    def rejected_total(self) -> int:
+        return sum(self.rejected.values())
+
+    def as_dict(self) -> dict[str, Any]:
+        return {
+            "cycles": self.cycles,
+            "tau_cycles": self.tau_cycles,
+            "rx_frames": self.rx_frames,
+            "accepted": self.accepted,
+            "rejected_total": self.rejected_total,
+            "rejected": dict(self.rejected),
+            "missed_deadlines": self.missed_deadlines,
+            "clamp_events": self.clamp_events,
+            "bus_failures": self.bus_failures,
+            "bus_recoveries": self.bus_recoveries,
+            "tx_errors": self.tx_errors,
+            "safe_cycles": self.safe_cycles,
+            "echoes": self.echoes,
+        }
+
+
+def _quantise_inside(v: float, lo: float, hi: float, res: float) -> float:
+    """The representable value nearest v that lies inside [lo, hi] (rounding never crosses a limit)."""
+    raw = round(v / res)
+    if raw * res > hi:
+        raw = math.floor(hi / res)
+    if raw * res < lo:
+        raw = math.ceil(lo / res)
+    return raw * res
+
+
+class Gateway:
+    def __init__(
+        self,
+        cfg: GatewayConfig,
+        stepper: Stepper,
+        codec: Codec,
+        limits: Limits,
+        link: BusLink,
+        sample_time: float,
+        traffic_log: can.Listener | None = None,
+        clock: Callable[[], float] = time.monotonic,
+    ) -> None:
+        self.cfg = cfg
+        self.stepper = stepper
+        self.codec = codec
+        self.limits = limits
+        self.link = link
+        self.T = float(sample_time)
+        self.traffic_log = traffic_log
+        self.clock = clock
+        m = stepper.m
+        self.m = m
+        self.stats = Stats()
+        self.tau = np.zeros(3)
+        self.tau_watch = Watchdog(cfg.tau_timeout_cycles * self.T)
+        fb_timeout = cfg.feedback_timeout_cycles * self.T
+        self.fb_watch = [Watchdog(fb_timeout) for _ in range(m)]
+        self.faults = np.zeros(m, dtype=bool)
+        self.sent_alpha = np.clip(np.zeros(m), limits.a_lo, limits.a_hi)
+        self.sent_u = np.zeros(m)
+        self.tx_counter: dict[int, int] = {}
+        self.state = STATE_INIT
+        self._pending_rx_wall: float | None = None  # receipt time of the newest tau not yet served
+        self._recovered = False
+        self._stop = False
+        self.last_latency_us = 0
+        self.latencies: list[float] = []  # s, tau receipt -> last setpoint sent, per tau-served cycle
+        self.record_latencies = False
+        self._echoing = link.cfg.get("interface") in ECHOING_INTERFACES
+
+    # --- frames in -------------------------------------------------------------------------------------
+    def handle(self, msg: can.Message, now: float) -> bool:
+        """Validate and apply one received frame; True if it was a valid tau command."""
+        if self._echoing and msg.arbitration_id in self.codec.tx_ids and not msg.is_error_frame:
+            self.stats.echoes += 1
+            return False
+        self.stats.rx_frames += 1
+        if self.traffic_log is not None:
+            self.traffic_log(msg)
+        res = self.codec.decode(msg)
+        if isinstance(res, Rejected):
+            self.stats.rejected[res.reason.value] += 1
+            if res.reason is Reason.ERROR_FRAME and msg.arbitration_id & CAN_ERR_BUSOFF:
+                self._bus_failed("bus-off error frame received")
+            log.debug("rejected frame 0x%X: %s %s", res.frame_id, res.reason.value, res.detail)
+            return False
+        assert isinstance(res, Decoded)
+        self.stats.accepted += 1
+        if res.frame_id == self.codec.tau.frame_id:
+            v = res.values
+            self.tau = np.array([v["X"], v["Y"], v["N"]])
+            self.tau_watch.feed(now)
+            wall = time.time()
+            ts = float(msg.timestamp or 0.0)
+            # Kernel receive timestamps are wall clock; an interface without them gets ours.
+            self._pending_rx_wall = ts if 0.0 < wall - ts < 1.0 else wall
+            return True
+        _, i = self.codec.rx[res.frame_id]
+        self.faults[i] = bool(res.values["Fault"])
+        self.fb_watch[i].feed(now)
+        return False
+
+    # --- one cycle -------------------------------------------------------------------------------------
+    def cycle(self, now: float, scheduled: float, final: bool = False) -> None:
+        st = self.stats
+        st.cycles += 1
+        fresh = self.tau_watch.fresh(now) and self.link.bus is not None and not final
+        if not fresh and self.tau_watch.ever_fed and self.tau_watch.just_expired(now):
+            # A stale stream must resynchronise its counter; the next frame is its new reference.
+            self.codec.reset_counter(self.codec.tau.frame_id)
+            log.warning(
+                "tau older than %.3f s: safe state (zero thrust, azimuth held)", self.tau_watch.timeout
+            )
+        faults = self.faults.copy()
+        if self.cfg.feedback_timeout_cycles > 0:
+            for i, w in enumerate(self.fb_watch):
+                if not w.fresh(now):
+                    faults[i] = True
+                    if w.ever_fed and w.just_expired(now):
+                        self.codec.reset_counter(self.codec.feedback[i].frame_id)
+        if fresh:
+            res = self.stepper.step(self.tau, faults)
+            self.state = STATE_BUS_RECOVERED if self._recovered else STATE_RUNNING
+        else:
+            res = self.stepper.step(np.zeros(3), np.ones(self.m, dtype=bool))
+            st.safe_cycles += 1
+            self.state = (
+                STATE_STOPPING if final else (STATE_SAFE_TIMEOUT if self.tau_watch.ever_fed else STATE_INIT)
+            )
+        u, alpha = self._last_line(res.u, res.alpha, active=fresh)
+        bus = self.link.bus
+        if bus is None:
+            self._pending_rx_wall = None
+            return
+        ok = True
+        for i, sp in enumerate(self.codec.setpoints):
+            ok = self._send(sp, {"Active": 1 if fresh else 0, "Thrust": u[i], "Azimuth": alpha[i]}) and ok
+        t_sent = time.time()
+        if self._pending_rx_wall is not None:
+            lat = max(0.0, t_sent - self._pending_rx_wall)
+            self.last_latency_us = int(lat * 1e6)
+            if self.record_latencies:
+                self.latencies.append(lat)
+            self._pending_rx_wall = None
+        else:
+            self.last_latency_us = 0
+        self.sent_u, self.sent_alpha = u, alpha
+        self._send_status(res, now, scheduled)
+        if ok and self.link.bus is not None:
+            self.link.healthy()
+            if self._recovered and fresh:
+                self._recovered = False
+        # The cycle counts as late when its setpoints left more than one period after it was due.
+        if self.clock() - scheduled > self.T:
+            st.missed_deadlines += 1
+
+    def _last_line(
+        self, u_in: NDArray[np.float64], a_in: NDArray[np.float64], active: bool
+    ) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
+        """Clamp and quantise right before encoding; count every time the allocator's value was outside."""
+        lim = self.limits
+        u = np.empty(self.m)
+        a = np.empty(self.m)
+        clamped = False
+        for i in range(self.m):
+            ui, ai = float(u_in[i]), float(a_in[i])
+            if not math.isfinite(ai):
+                clamped, ai = True, float(self.sent_alpha[i])
+            if not math.isfinite(ui):
+                clamped, ui = True, 0.0
+            tol_u = CLAMP_TOLERANCE * (lim.u_hi[i] - lim.u_lo[i] + 1.0)
+            tol_a = CLAMP_TOLERANCE * (lim.a_hi[i] - lim.a_lo[i] + 1.0)
+            if ui < lim.u_lo[i] - tol_u or ui > lim.u_hi[i] + tol_u:
+                clamped = True
+            if ai < lim.a_lo[i] - tol_a or ai > lim.a_hi[i] + tol_a:
+                clamped = True
+            if not active:
+                # Safe state: zero thrust, azimuth held where it was last sent.
+                ui, ai = 0.0, float(self.sent_alpha[i])
+            # Zero thrust (stopped) is always allowed, even for a thruster whose u_min > 0.
+            u_lo, u_hi = min(lim.u_lo[i], 0.0), max(lim.u_hi[i], 0.0)
+            u[i] = _quantise_inside(min(max(ui, u_lo), u_hi), u_lo, u_hi, lim.u_res[i])
+            a[i] = _quantise_inside(
+                min(max(ai, lim.a_lo[i]), lim.a_hi[i]), lim.a_lo[i], lim.a_hi[i], lim.a_res[i]
+            )
+        if clamped:
+            self.stats.clamp_events += 1
+            log.warning("last-line clamp: allocator output outside limits: u=%s alpha=%s", u_in, a_in)
+        return u, a
+
+    def _send_status(self, res: Any, now: float, scheduled: float) -> None:
+        c, st = self.codec, self.stats
+        age = self.tau_watch.age(now)
+        self._send(
+            c.status,
+            {
+                "State": self.state,
+                "AllocStatus": int(res.status) & 0xFF,
+                "Iterations": min(int(res.iterations), 255),
+                "RejectedFrames": st.rejected_total & 0xFFFF,
+                "MissedDeadlines": st.missed_deadlines & 0xFFFF,
+            },
+        )
+        self._send(
+            c.diag,
+            {
+                "ClampEvents": st.clamp_events & 0xFF,
+                "BusRecoveries": st.bus_recoveries & 0xFF,
+                "Power": round(c.diag.saturate("Power", res.power if math.isfinite(res.power) else 0.0) / 100)
+                * 100,
+                "DetBBT": round(
+                    c.diag.saturate("DetBBT", res.det_bbt if math.isfinite(res.det_bbt) else 0.0)
+                ),
+            },
+        )
+        sl = [float(x) if math.isfinite(float(x)) else 0.0 for x in res.slack]
+        self._send(
+            c.slack,
+            {
+                "SlackX": round(c.slack.saturate("SlackX", sl[0]) / c.slack.resolution("SlackX"))
+                * c.slack.resolution("SlackX"),
+                "SlackY": round(c.slack.saturate("SlackY", sl[1]) / c.slack.resolution("SlackY"))
+                * c.slack.resolution("SlackY"),
+                "SlackN": round(c.slack.saturate("SlackN", sl[2]) / c.slack.resolution("SlackN"))
+                * c.slack.resolution("SlackN"),
+            },
+        )
+        self._send(
+            c.timing,
+            {
+                "LatencyUs": min(self.last_latency_us, 65535),
+                "CycleUs": min(int((self.clock() - scheduled) * 1e6), 65535)
+                if self.clock() >= scheduled
+                else 0,
+                "TauAgeMs": min(int(age * 1000), 65535) if math.isfinite(age) else 65535,
+            },
+        )
+
+    def _send(self, e2e: Any, values: dict[str, float]) -> bool:
+        bus = self.link.bus
+        if bus is None:
+            return False
+        fid = e2e.frame_id
+        cnt = self.tx_counter.get(fid, -1) + 1 & 0xF
+        self.tx_counter[fid] = cnt
+        data = e2e.encode(values, cnt)
+        msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False)
+        try:
+            bus.send(msg)
+        except (can.CanError, OSError) as exc:
+            if is_bus_down(exc):
+                self._bus_failed(f"send failed: {exc}")
+            else:
+                # A full transmit queue (nobody acknowledging) is not a dead interface: count, go on.
+                self.stats.tx_errors += 1
+            return False
+        if self.traffic_log is not None:
+            msg.timestamp = time.time()
+            self.traffic_log(msg)
+        return True
+
+    def _bus_failed(self, reason: str) -> None:
+        self.stats.bus_failures += 1
+        self.link.fail(reason)
+
+    # --- the loop --------------------------------------------------------------------------------------
+    def stop(self) -> None:
+        self._stop = True
+
+    def run(self, duration: float | None = None, on_ready: Callable[[], None] | None = None) -> Stats:
+        T = self.T
+        tau_trigger = self.cfg.trigger == "tau"
+        min_gap = self.cfg.min_interval * T
+        start = self.clock()
+        end = math.inf if duration is None else start + duration
+        self.link.ensure(start)
+        log.info(
+            "running: %s on %s, %.0f Hz, trigger %s, tau timeout %.3f s",
+            self.stepper.description,
+            describe(self.link.cfg),
+            1.0 / T,
+            self.cfg.trigger,
+            self.tau_watch.timeout,
+        )
+        if on_ready is not None:
+            on_ready()
+        next_due = start  # when the next clock-driven cycle is due
+        last_cycle = -math.inf
+        pending = False  # a tau arrived too soon after the previous cycle; run at last_cycle + min_gap
+        while not self._stop:
+            now = self.clock()
+            if now >= end:
+                break
+            if self.link.bus is None and self.link.ensure(now):
+                self._on_reconnect()
+            due = min(next_due, last_cycle + min_gap) if pending else next_due
+            if now >= due:
+                late = now - due
+                if late > T:
+                    # Woken up more than a period late (machine stalled): count the cycles lost, resync.
+                    self.stats.missed_deadlines += int(late // T)
+                    due = now
+                self.cycle(now, due)
+                last_cycle = now
+                next_due = (now + T * (1 + self.cfg.grace)) if (pending and tau_trigger) else due + T
+                if pending:
+                    self.stats.tau_cycles += 1
+                pending = False
+                continue
+            timeout = min(due - now, 0.1)  # short enough that SIGINT/SIGTERM is seen promptly
+            bus = self.link.bus
+            if bus is None:
+                time.sleep(timeout)
+                continue
+            try:
+                msg = bus.recv(timeout=timeout)
+            except (can.CanError, OSError) as exc:
+                self._bus_failed(f"receive failed: {exc}")
+                continue
+            if msg is None:
+                continue
+            now = self.clock()
+            if self.handle(msg, now) and tau_trigger:
+                if now - last_cycle >= min_gap:
+                    self.cycle(now, now)
+                    self.stats.tau_cycles += 1
+                    last_cycle = now
+                    next_due = now + T * (1 + self.cfg.grace)
+                    pending = False
+                else:
+                    pending = True
+        self.shutdown()
+        return self.stats
+
+    def _on_reconnect(self) -> None:
+        self.stats.bus_recoveries += 1
+        self._recovered = True
+        for fid in self.codec.counters:
+            self.codec.reset_counter(fid)
+        log.warning("bus %s is back (recovery %d)", describe(self.link.cfg), self.stats.bus_recoveries)
+
+    def shutdown(self) -> None:
+        """Leave the thrusters stopped: one final zero-thrust cycle with State STOPPING."""
+        try:
+            now = self.clock()
+            self.cycle(now, now, final=True)
+        except Exception as exc:  # shutting down regardless
+            log.warning("final safe-state cycle failed: %s", exc)
+        self.link.close()
+        if self.traffic_log is not None:
+            self.traffic_log.stop()
+        self.stepper.close()
+        s = self.stats
+        log.info(
+            "stopped after %d cycles (%d tau-triggered, %d safe): %d frames received, %d accepted, "
+            "%d rejected %s, %d missed deadlines, %d clamp events, %d bus failures, %d recoveries",
+            s.cycles,
+            s.tau_cycles,
+            s.safe_cycles,
+            s.rx_frames,
+            s.accepted,
+            s.rejected_total,
+            dict(s.rejected),
+            s.missed_deadlines,
+            s.clamp_events,
+            s.bus_failures,
+            s.bus_recoveries,
+        )
+
+
+def make_limits(stepper: Stepper, codec: Codec) -> Limits:
+    """The allocator's own limits (from the FMU's parameters), checked against what the DBC can carry."""
+    u_min, u_max, a_min, a_max = stepper.limits()
+    codec.check_vessel(u_min, u_max, a_min, a_max)
+    return Limits(
+        u_lo=np.array(u_min, float),
+        u_hi=np.array(u_max, float),
+        a_lo=np.array(a_min, float),
+        a_hi=np.array(a_max, float),
+        u_res=np.array([sp.resolution("Thrust") for sp in codec.setpoints]),
+        a_res=np.array([sp.resolution("Azimuth") for sp in codec.setpoints]),
+    )
+
+
+__all__ = ["Gateway", "Limits", "Stats", "make_limits", "proto"]

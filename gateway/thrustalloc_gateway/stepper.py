@@ -1,0 +1,219 @@
+"""What the loop steps once per cycle: the allocator FMU through fmpy (production) or the library (dev).
+
+Both take (tau, faults) and return the same `StepResult`, so the loop and its tests do not care which.
+The FMU's variables are found by name in its modelDescription.xml once, at start-up; the hot path only
+does setReal/setBoolean/doStep/getReal/getInteger on value references resolved then.
+"""
+
+from __future__ import annotations
+
+import re
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+Array = NDArray[np.float64]
+
+
+class StepperError(RuntimeError):
+    """The FMU cannot be used by the gateway (missing variables, wrong thruster count, ...)."""
+
+
+@dataclass
+class StepResult:
+    u: Array  # N
+    alpha: Array  # rad
+    status: int  # thrustalloc.allocator.Status bits
+    iterations: int
+    power: float  # W
+    det_bbt: float
+    slack: Array  # commanded - achieved, (3,)
+
+
+class Stepper(Protocol):
+    m: int
+    dt: float
+    description: str
+
+    def step(self, tau: Array, faults: NDArray[np.bool_]) -> StepResult: ...
+
+    def limits(self) -> tuple[list[float], list[float], list[float], list[float]]: ...
+
+    def close(self) -> None: ...
+
+
+class LibraryStepper:
+    """thrustalloc.Allocator in-process: for unit tests and development without an FMU."""
+
+    def __init__(self, vessel: Any, dt: float | None = None) -> None:
+        from thrustalloc.allocator import Allocator
+
+        self.alloc = Allocator(vessel)
+        self.m = int(vessel.m)
+        self.dt = float(dt if dt is not None else vessel.sample_time)
+        self.description = f"library allocator ({vessel.name})"
+        self.vessel = vessel
+
+    def limits(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        v = self.vessel
+        return list(v.u_min), list(v.u_max), list(v.alpha_min), list(v.alpha_max)
+
+    def step(self, tau: Array, faults: NDArray[np.bool_]) -> StepResult:
+        r = self.alloc.step(tau, faults, self.dt)
+        return StepResult(
+            r.u, r.alpha, int(r.status), int(r.iterations), float(r.power), float(r.det_bbt), r.slack
+        )
+
+    def close(self) -> None:
+        pass
+
+
+_THRUSTER_RE = re.compile(r"^thruster\[(\d+)\]\.(\w+)$")
+
+
+class FmuStepper:
+    """An FMI 2.0 co-simulation FMU run through fmpy's low-level FMU2Slave."""
+
+    def __init__(self, fmu_path: str | Path, dt: float | None = None, instance_name: str = "gateway") -> None:
+        from fmpy import extract, read_model_description
+        from fmpy.fmi2 import FMU2Slave
+
+        path = Path(fmu_path)
+        try:
+            md = read_model_description(str(path))
+        except Exception as exc:  # fmpy raises for a missing file, a bad zip or a bad XML alike
+            raise StepperError(f"{path}: cannot read the FMU's modelDescription: {exc}") from exc
+        if md.fmiVersion != "2.0" or md.coSimulation is None:
+            raise StepperError(f"{path}: need an FMI 2.0 co-simulation FMU, got FMI {md.fmiVersion}")
+        self.model_description = md
+        by_name = {v.name: v for v in md.modelVariables}
+
+        def vr(name: str, causality: str | None = None) -> int:
+            v = by_name.get(name)
+            if v is None:
+                raise StepperError(f"{path}: the FMU has no variable {name!r}")
+            if causality is not None and v.causality != causality:
+                raise StepperError(f"{path}: variable {name!r} is {v.causality}, expected {causality}")
+            return int(v.valueReference)
+
+        idx = sorted({int(mt.group(1)) for n in by_name if (mt := _THRUSTER_RE.match(n))})
+        m = len(idx)
+        if m == 0 or idx != list(range(1, m + 1)):
+            raise StepperError(f"{path}: thruster variables must be numbered thruster[1..m], found {idx}")
+        self.m = m
+        self._tau = [vr(f"tau.{a}", "input") for a in ("X", "Y", "N")]
+        self._fault = [vr(f"thruster[{i}].fault", "input") for i in idx]
+        self._u = [vr(f"thruster[{i}].thrust", "output") for i in idx]
+        self._alpha = [vr(f"thruster[{i}].azimuth", "output") for i in idx]
+        outputs = [
+            v for v in md.modelVariables if v.causality == "output" and not v.name.startswith("thruster[")
+        ]
+
+        def find(pattern: str, type_: str) -> int | None:
+            for v in outputs:
+                if v.type == type_ and re.search(pattern, v.name, re.IGNORECASE):
+                    return int(v.valueReference)
+            return None
+
+        # Diagnostics are optional: named loosely so a renamed output does not stop the gateway.
+        self._status = find(r"(^|\.)status$", "Integer")
+        self._iterations = find(r"iter", "Integer")
+        self._power = find(r"power", "Real")
+        self._det = find(r"det", "Real")
+        slack = [find(rf"slack.*[._\[]{a}\]?$", "Real") for a in ("X", "Y", "N")]
+        self._slack = [s for s in slack if s is not None] if all(s is not None for s in slack) else []
+        self._reals_out = (
+            self._u
+            + self._alpha
+            + ([self._power] if self._power is not None else [])
+            + ([self._det] if self._det is not None else [])
+            + self._slack
+        )
+        self._ints_out = [r for r in (self._status, self._iterations) if r is not None]
+        # Vessel parameters the FMU exposes, for the start-up consistency check (optional).
+        self.parameters: dict[str, int] = {
+            v.name: int(v.valueReference)
+            for v in md.modelVariables
+            if v.causality in ("parameter", "calculatedParameter") and v.type == "Real"
+        }
+
+        step = md.defaultExperiment.stepSize if md.defaultExperiment is not None else None
+        self.dt = float(dt if dt is not None else (step if step else 0.1))
+        if (
+            step
+            and abs(float(step) - self.dt) > 1e-12
+            and not md.coSimulation.canHandleVariableCommunicationStepSize
+        ):
+            raise StepperError(f"{path}: the FMU steps at {step} s only, gateway asked for {self.dt} s")
+
+        self._unzip = extract(str(path))
+        self.fmu = FMU2Slave(
+            guid=md.guid,
+            unzipDirectory=self._unzip,
+            modelIdentifier=md.coSimulation.modelIdentifier,
+            instanceName=instance_name,
+        )
+        self.fmu.instantiate()
+        self.fmu.setupExperiment(startTime=0.0)
+        self.fmu.enterInitializationMode()
+        self.fmu.exitInitializationMode()
+        self.t = 0.0
+        # The vessel file the FMU was built from (fmu_build ships it), when present.
+        vf = Path(self._unzip) / "resources" / "vessel.toml"
+        self.vessel_file: Path | None = vf if vf.is_file() else None
+        self.description = f"FMU {path.name} ({md.modelName}, guid {md.guid})"
+        self._closed = False
+
+    def get_parameters(self, names: list[str]) -> list[float]:
+        missing = [n for n in names if n not in self.parameters]
+        if missing:
+            raise StepperError(f"{self.description}: no parameter(s) {', '.join(missing)}")
+        return list(self.fmu.getReal([self.parameters[n] for n in names]))
+
+    def limits(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        """Thrust and azimuth limits per thruster, as the FMU itself holds them."""
+        r = range(1, self.m + 1)
+        return (
+            self.get_parameters([f"thruster[{i}].thrustMin" for i in r]),
+            self.get_parameters([f"thruster[{i}].thrustMax" for i in r]),
+            self.get_parameters([f"thruster[{i}].azimuthMin" for i in r]),
+            self.get_parameters([f"thruster[{i}].azimuthMax" for i in r]),
+        )
+
+    def step(self, tau: Array, faults: NDArray[np.bool_]) -> StepResult:
+        fmu = self.fmu
+        fmu.setReal(self._tau, [float(tau[0]), float(tau[1]), float(tau[2])])
+        fmu.setBoolean(self._fault, [bool(f) for f in faults])
+        fmu.doStep(currentCommunicationPoint=self.t, communicationStepSize=self.dt)
+        self.t += self.dt
+        r = fmu.getReal(self._reals_out)
+        m = self.m
+        u = np.array(r[:m], dtype=float)
+        alpha = np.array(r[m : 2 * m], dtype=float)
+        k = 2 * m
+        power = det = float("nan")
+        if self._power is not None:
+            power = float(r[k])
+            k += 1
+        if self._det is not None:
+            det = float(r[k])
+            k += 1
+        slack = np.array(r[k : k + 3], dtype=float) if self._slack else np.full(3, np.nan)
+        ints = fmu.getInteger(self._ints_out) if self._ints_out else []
+        status = int(ints[0]) if self._status is not None else 0
+        iterations = int(ints[-1]) if self._iterations is not None else 0
+        return StepResult(u, alpha, status, iterations, power, det, slack)
+
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        try:
+            self.fmu.terminate()
+            self.fmu.freeInstance()
+        finally:
+            shutil.rmtree(self._unzip, ignore_errors=True)

@@ -1,0 +1,36 @@
+"""Freshness of a data stream: fed on every valid frame, stale once older than its timeout."""
+
+from __future__ import annotations
+
+import math
+
+
+class Watchdog:
+    def __init__(self, timeout: float) -> None:
+        if not timeout >= 0:
+            raise ValueError(f"timeout must be >= 0, got {timeout}")
+        self.timeout = float(timeout)
+        self.last: float | None = None
+        self._expired_reported = False
+
+    @property
+    def ever_fed(self) -> bool:
+        return self.last is not None
+
+    def feed(self, now: float) -> None:
+        self.last = now
+        self._expired_reported = False
+
+    def age(self, now: float) -> float:
+        return math.inf if self.last is None else now - self.last
+
+    def fresh(self, now: float) -> bool:
+        # <= so a stream arriving exactly every `timeout` seconds stays fresh.
+        return self.last is not None and now - self.last <= self.timeout
+
+    def just_expired(self, now: float) -> bool:
+        """True once per expiry (the first call after going stale), for one-off actions and logs."""
+        if self.fresh(now) or self._expired_reported or self.last is None:
+            return False
+        self._expired_reported = True
+        return True
