@@ -1,0 +1,190 @@
+"""The FMU as a file: fmpy validation, determinism, the interface declared in modelDescription.xml
+(names, units, start values from the vessel, ModelStructure), the OSP-IS file, the CLI, every vessel."""
+
+from __future__ import annotations
+
+import io
+import sys
+import zipfile
+from contextlib import redirect_stdout
+from pathlib import Path
+from xml.etree import ElementTree as ET
+
+import fmpy
+import numpy as np
+import pytest
+from conftest import paper_dict, to_toml
+from fmpy.validation import validate_fmu
+from thrustalloc import Vessel, load_vessel
+from thrustalloc.fmu_build import OSP_NS, add_arguments, build_fmu
+from thrustalloc.vessel import MODELS_DIR
+
+PAPER_FMU = "ThrustAllocator_paper_4azimuth.fmu"
+
+
+@pytest.fixture(scope="session")
+def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.getbasetemp() / "fmu_paper"
+    path = out / PAPER_FMU
+    if not path.exists():
+        build_fmu(None, out)
+    return path
+
+
+@pytest.fixture(scope="module")
+def vessel() -> Vessel:
+    return load_vessel()
+
+
+def test_fmpy_validate_finds_no_problems(fmu_path: Path) -> None:
+    assert validate_fmu(str(fmu_path)) == []
+
+
+def test_build_is_deterministic(tmp_path: Path, fmu_path: Path) -> None:
+    again = build_fmu(None, tmp_path)
+    assert again.fmu.read_bytes() == fmu_path.read_bytes()
+    assert again.osp.read_bytes() == (fmu_path.parent / again.osp.name).read_bytes()
+    with zipfile.ZipFile(again.fmu) as zf:
+        names = zf.namelist()
+        assert names == sorted(names)
+        assert {i.date_time for i in zf.infolist()} == {(1980, 1, 1, 0, 0, 0)}
+
+
+def test_guid_follows_the_inputs(tmp_path: Path, fmu_path: Path) -> None:
+    data = paper_dict()
+    data["thruster"][0]["u_max"] = 90000.0
+    f = tmp_path / "paper_4azimuth.toml"  # same name, other content
+    f.write_text(to_toml(data), encoding="utf-8")
+    other = build_fmu(f, tmp_path / "out")
+    assert other.guid != fmpy.read_model_description(str(fmu_path)).guid
+    assert other.guid == fmpy.read_model_description(str(other.fmu)).guid
+
+
+def test_interface_names_units_and_starts(fmu_path: Path, vessel: Vessel) -> None:
+    md = fmpy.read_model_description(str(fmu_path))
+    by_name = {v.name: v for v in md.modelVariables}
+    units = {u.name for u in md.unitDefinitions}
+    m = vessel.m
+    assert [v.name for v in md.modelVariables if v.causality == "input"] == (
+        ["tau.X", "tau.Y", "tau.N"] + [f"thruster[{i + 1}].fault" for i in range(m)]
+    )
+    assert {by_name[f"tau.{a}"].unit for a in "XY"} == {"N"} and by_name["tau.N"].unit == "N.m"
+    for i in range(m):
+        assert by_name[f"thruster[{i + 1}].fault"].type == "Boolean"
+        assert by_name[f"thruster[{i + 1}].thrust"].unit == "N"
+        assert by_name[f"thruster[{i + 1}].azimuth"].unit == "rad"
+        assert by_name[f"thruster[{i + 1}].azimuth"].causality == "output"
+    for name in ("tauAchieved.X", "slack.N", "power", "detBBT", "status", "iterations"):
+        assert by_name[name].causality == "output"
+    for v in md.modelVariables:
+        assert v.description, v.name
+        if v.type == "Real":
+            assert v.unit in units, v.name
+    # Start values are the vessel file's, exactly.
+    for i in range(m):
+        p = f"thruster[{i + 1}]."
+        assert by_name[p + "x"].variability == "fixed"
+        assert float(by_name[p + "x"].start) == vessel.x[i]
+        assert float(by_name[p + "thrustMax"].start) == vessel.u_max[i]
+        assert float(by_name[p + "azimuthMin"].start) == vessel.alpha_min[i]
+        assert float(by_name[p + "azimuthRateMax"].start) == vessel.rate_max[i]
+        assert float(by_name[p + "azimuthInit"].start) == vessel.alpha_init[i]
+        assert float(by_name[f"weights.omega[{i + 1}]"].start) == vessel.weights.omega[i]
+    assert by_name["weights.rho"].variability == "tunable"
+    assert float(by_name["weights.rho"].start) == vessel.weights.rho
+    assert [float(by_name[f"weights.Q[{j}]"].start) for j in (1, 2, 3)] == list(vessel.weights.Q)
+    assert md.defaultExperiment is not None
+    assert float(md.defaultExperiment.stepSize) == vessel.sample_time
+    cs = md.coSimulation
+    assert cs is not None and cs.canGetAndSetFMUstate and cs.canSerializeFMUstate
+    assert cs.canHandleVariableCommunicationStepSize
+
+
+def test_model_structure_lists_every_output(fmu_path: Path) -> None:
+    md = fmpy.read_model_description(str(fmu_path))
+    outputs = [v for v in md.modelVariables if v.causality == "output"]
+    assert [u.variable for u in md.outputs] == outputs
+    assert [u.variable for u in md.initialUnknowns] == outputs
+    thrust = next(u for u in md.initialUnknowns if u.variable.name == "thruster[1].thrust")
+    assert {d.name for d in thrust.dependencies} == {
+        "thruster[1].thrustInit", "thruster[1].thrustMin", "thruster[1].thrustMax"}
+
+
+def test_osp_interface_specification_matches_the_variables(fmu_path: Path) -> None:
+    md = fmpy.read_model_description(str(fmu_path))
+    by_name = {v.name: v for v in md.modelVariables}
+    osp = fmu_path.parent / f"{md.modelName}_OspModelDescription.xml"
+    root = ET.parse(osp).getroot()
+    assert root.tag == f"{{{OSP_NS}}}OspModelDescription"
+    osp_units = {u.get("name") for u in root.iter(f"{{{OSP_NS}}}Unit")}
+    vg = root.find(f"{{{OSP_NS}}}VariableGroups")
+    assert vg is not None
+    groups = {g.get("name"): g for g in vg}
+    assert {"force_command", "thruster_commands"} <= set(groups)
+    for name, g in groups.items():
+        refs = [v.get("ref") for v in g.iter(f"{{{OSP_NS}}}Variable")]
+        assert refs, name
+        assert len({by_name[r].causality for r in refs}) == 1, name  # one direction per group
+        for v in g.iter(f"{{{OSP_NS}}}Variable"):
+            var = by_name[v.get("ref", "")]
+            assert v.get("unit") == var.unit, (name, var.name)
+            assert var.unit is None or var.unit in osp_units
+    force = [v.get("ref") for v in groups["force_command"]]
+    assert force == ["tau.X", "tau.Y", "tau.N"]
+    assert all(by_name[r].causality == "output" for r in
+               [v.get("ref", "") for v in groups["thruster_commands"]])
+
+
+def test_cli_builds_and_prints_the_path(tmp_path: Path) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["-o", str(tmp_path)])
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        assert args.run(args) == 0
+    printed = Path(buf.getvalue().strip())
+    assert printed == tmp_path / PAPER_FMU and printed.is_file()
+
+
+def test_console_command(tmp_path: Path) -> None:
+    """`thrustalloc build-fmu VESSEL -o DIR` through the real console entry point."""
+    import subprocess
+
+    vessel_file = MODELS_DIR / "vessels" / "paper_4azimuth.toml"
+    res = subprocess.run([sys.executable, "-m", "thrustalloc.cli", "build-fmu", str(vessel_file), "-o",
+                          str(tmp_path)], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert Path(res.stdout.strip().splitlines()[-1]).is_file()
+
+
+@pytest.mark.parametrize("vessel_file", sorted((MODELS_DIR / "vessels").glob("*.toml")), ids=lambda p: p.stem)
+def test_every_vessel_in_models_builds_a_valid_fmu(tmp_path: Path, vessel_file: Path) -> None:
+    res = build_fmu(vessel_file, tmp_path)
+    assert validate_fmu(str(res.fmu)) == []
+    md = fmpy.read_model_description(str(res.fmu))
+    m = load_vessel(vessel_file).m
+    assert sum(v.name.endswith("].fault") for v in md.modelVariables) == m
+
+
+def test_other_layout_with_a_fixed_thruster(tmp_path: Path) -> None:
+    """Interface generated from the file: three thrusters, one of them a fixed tunnel thruster."""
+    data = paper_dict()
+    data["name"] = "three_with_tunnel"
+    data["thruster"] = data["thruster"][:2] + [{
+        "name": "tunnel", "type": "fixed", "x": 15.0, "y": 0.0, "u_min": -3e4, "u_max": 3e4,
+        "alpha_deg": 90.0, "k": 0.02}]
+    f = tmp_path / "three_with_tunnel.toml"
+    f.write_text(to_toml(data), encoding="utf-8")
+    res = build_fmu(f, tmp_path / "out")
+    assert res.fmu.name == "ThrustAllocator_three_with_tunnel.fmu"
+    assert validate_fmu(str(res.fmu)) == []
+    from thrustalloc.harness import run_fmu, run_library
+
+    t = np.arange(100) * 0.1
+    tau = np.tile([2e4, 1e4, 1e5], (100, 1))
+    a, b = run_fmu(res.fmu, t, tau), run_library(f, t, tau)
+    for key in a:
+        np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12)
+    assert np.all(a["alpha"][:, 2] == np.radians(90.0))
