@@ -19,8 +19,9 @@ log = logging.getLogger("thrustalloc_gateway")
 
 DEFAULT_INTERFACE = "socketcan"
 DEFAULT_CHANNEL = "vcan0"
-# errno values meaning the interface itself is gone or down (reopen), as opposed to a full queue.
-BUS_DOWN_ERRNOS = {errno.ENETDOWN, errno.ENODEV, errno.ENXIO, errno.EBADF, errno.ENETUNREACH}
+# errno values of a transient send failure (transmit queue full: nobody acknowledging): count, carry on.
+# Anything else (ENETDOWN, ENODEV, a closed socket...) means the link is broken: reopen it.
+TRANSIENT_ERRNOS = {errno.ENOBUFS, errno.EAGAIN}
 
 
 def resolve_bus_config(
@@ -60,10 +61,10 @@ def describe(cfg: dict[str, Any]) -> str:
 
 def is_bus_down(exc: BaseException) -> bool:
     code = getattr(exc, "error_code", None) or getattr(exc, "errno", None)
-    if code in BUS_DOWN_ERRNOS:
-        return True
-    cause = exc.__cause__ or exc.__context__
-    return cause is not None and cause is not exc and is_bus_down(cause)
+    if code in TRANSIENT_ERRNOS:
+        return False
+    cause = exc.__cause__
+    return cause is None or cause is exc or is_bus_down(cause)
 
 
 class BusLink:

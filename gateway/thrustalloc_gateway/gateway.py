@@ -92,13 +92,18 @@ class Stats:
 
 
 def _quantise_inside(v: float, lo: float, hi: float, res: float) -> float:
-    """The representable value nearest v that lies inside [lo, hi] (rounding never crosses a limit)."""
+    """The representable value nearest v that lies inside [lo, hi] (rounding never crosses a limit).
+
+    A range narrower than one step (a fixed thruster's azimuth) may hold no representable value: then
+    the nearest one, half a step at most from the limit."""
     raw = round(v / res)
     if raw * res > hi:
         raw = math.floor(hi / res)
     if raw * res < lo:
         raw = math.ceil(lo / res)
-    return raw * res
+    if raw * res > hi:
+        raw = round(v / res)
+    return float(raw * res)
 
 
 class Gateway:

@@ -25,8 +25,8 @@ class Watchdog:
         return math.inf if self.last is None else now - self.last
 
     def fresh(self, now: float) -> bool:
-        # <= so a stream arriving exactly every `timeout` seconds stays fresh.
-        return self.last is not None and now - self.last <= self.timeout
+        # <= (and a nanosecond of rounding) so a stream arriving exactly every `timeout` stays fresh.
+        return self.last is not None and now - self.last <= self.timeout + 1e-9
 
     def just_expired(self, now: float) -> bool:
         """True once per expiry (the first call after going stale), for one-off actions and logs."""

@@ -1,0 +1,225 @@
+"""The gateway loop in-process on python-can's `virtual` bus: tracking, watchdog, faults, bad frames,
+last-line clamp, bus loss. Real python-can frames, no kernel; the cross-process SocketCAN tests are in
+test_gateway_vcan.py."""
+
+from __future__ import annotations
+
+import itertools
+import threading
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+
+import can
+import numpy as np
+import pytest
+from thrustalloc.vessel import Vessel, load_vessel
+from thrustalloc_gateway.bus import BusLink
+from thrustalloc_gateway.codec import Codec
+from thrustalloc_gateway.config import DEFAULT_DBC, GatewayConfig
+from thrustalloc_gateway.gateway import (
+    STATE_INIT,
+    STATE_RUNNING,
+    STATE_SAFE_TIMEOUT,
+    STATE_STOPPING,
+    Gateway,
+    make_limits,
+)
+from thrustalloc_gateway.peer import Peer, achieved_tau, quantisation_bound
+from thrustalloc_gateway.stepper import LibraryStepper, Stepper, StepResult
+
+T = 0.05
+_channels = itertools.count()
+
+
+@dataclass
+class Rig:
+    gw: Gateway
+    peer: Peer
+    thread: threading.Thread
+    vessel: Vessel
+    last_sent: float = 0.0
+
+    def drive(self, tau: tuple[float, float, float], cycles: int) -> None:
+        """Play the DP controller: one tau frame per period, reading everything in between."""
+        for _ in range(cycles):
+            self.peer.send_tau(*tau)
+            self.last_sent = time.monotonic()
+            self.peer.pump(T)
+
+
+def _start(stepper: Stepper | None = None, **cfg: object) -> Iterator[Rig]:
+    vessel = load_vessel()
+    ch = f"gwtest{next(_channels)}"
+    st = stepper or LibraryStepper(vessel, T)
+    codec = Codec.load(DEFAULT_DBC, st.m)
+    link = BusLink({"interface": "virtual", "channel": ch})
+    gw = Gateway(GatewayConfig(engine="library", **cfg), st, codec, make_limits(st, codec), link, T)  # type: ignore[arg-type]
+    bus = can.Bus(interface="virtual", channel=ch)
+    th = threading.Thread(target=gw.run, daemon=True)
+    th.start()
+    rig = Rig(gw, Peer(bus, Codec.load(DEFAULT_DBC, st.m)), th, vessel)
+    try:
+        rig.peer.wait_status(2.0)
+        yield rig
+    finally:
+        gw.stop()
+        th.join(5.0)
+        bus.shutdown()
+
+
+@pytest.fixture
+def rig() -> Iterator[Rig]:
+    yield from _start()
+
+
+def assert_tracks(rig: Rig, tau: tuple[float, float, float]) -> None:
+    u, a = rig.peer.thrusts_azimuths()
+    v = rig.vessel
+    assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
+    assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
+    got = achieved_tau(u, a, v.x, v.y)
+    tol = quantisation_bound(rig.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])  # + allocator's own
+    assert np.all(np.abs(got - np.array(tau)) <= tol), (got, tau, tol)
+
+
+def test_init_is_safe_then_tracks_an_attainable_command(rig: Rig) -> None:
+    s = rig.peer.snap
+    assert s.status["State"] == STATE_INIT
+    assert all(s.setpoints[i]["Active"] == 0 and s.setpoints[i]["Thrust"] == 0 for i in range(4))
+    tau = (100000.0, 0.0, 100000.0)
+    rig.drive(tau, 10)
+    assert s.status["State"] == STATE_RUNNING and s.status["RejectedFrames"] == 0
+    assert all(s.setpoints[i]["Active"] == 1 for i in range(4))
+    assert_tracks(rig, tau)
+    assert 0 < s.timing["LatencyUs"] < 50000
+    assert rig.gw.stats.tau_cycles >= 8
+
+
+def test_watchdog_trips_within_its_cycles_and_recovers(rig: Rig) -> None:
+    tau = (100000.0, 0.0, -50000.0)
+    rig.drive(tau, 6)
+    _, az_before = rig.peer.thrusts_azimuths()
+    st = rig.peer.wait_status(2.0, lambda s: s["State"] == STATE_SAFE_TIMEOUT)
+    tripped_after = time.monotonic() - rig.last_sent
+    # 3 cycles of timeout, then at most one period (plus the grace) to the next cycle, plus slack
+    assert 3 * T <= tripped_after <= 3 * T + 1.25 * T + 0.03, tripped_after
+    u, az = rig.peer.thrusts_azimuths()
+    # held: where the last running cycles (3 at most after the last tau) left them
+    assert np.all(u == 0) and np.all(np.abs(az - az_before) <= 3 * T * rig.vessel.rate_max + 1e-4)
+    assert all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(4))
+    rig.peer.pump(5 * T)
+    assert np.array_equal(rig.peer.thrusts_azimuths()[1], az)
+    assert rig.peer.snap.status["State"] == STATE_SAFE_TIMEOUT
+    assert st["RejectedFrames"] == 0
+    rig.peer.pump(0.3)
+    rig.drive(tau, 1)
+    assert rig.peer.snap.status["State"] == STATE_RUNNING
+    rig.drive(tau, 8)
+    assert_tracks(rig, tau)
+
+
+def test_fault_reconfigures(rig: Rig) -> None:
+    tau = (100000.0, 0.0, 0.0)
+    rig.drive(tau, 4)
+    rig.peer.send_feedback(0, True)
+    rig.drive(tau, 4)
+    u, _ = rig.peer.thrusts_azimuths()
+    assert u[0] == 0 and u[1:].sum() > 90000
+    assert_tracks(rig, tau)
+    rig.peer.send_feedback(0, False)
+    rig.drive(tau, 4)
+    assert rig.peer.thrusts_azimuths()[0][0] > 0
+
+
+def test_bad_frames_rejected_and_counted_setpoints_unaffected(rig: Rig) -> None:
+    tau = (80000.0, 0.0, 40000.0)
+    rig.drive(tau, 6)
+    before = rig.peer.snap.status["RejectedFrames"]
+    p = rig.peer
+    # would drive the vessel astern if acted on; carries the next counter, so only its defect rejects it
+    good = p.tau_frame(-300000.0, 0.0, 0.0, counter=p.tau_counter)
+    bad: list[can.Message] = []
+    bad.append(can.Message(arbitration_id=0x100, data=bytes(good.data)[:6], is_extended_id=False))
+    crc = bytearray(good.data)
+    crc[0] ^= 0x5A
+    bad.append(can.Message(arbitration_id=0x100, data=bytes(crc), is_extended_id=False))
+    bad.append(p.tau_frame(-300000.0, 0.0, 0.0, counter=(p.tau_counter - 1) & 0xF))  # repeated
+    bad.append(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
+    bad.append(can.Message(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8)))
+    for m in bad:
+        p.bus.send(m)
+        p.pump(0.005)
+    rig.drive(tau, 3)
+    assert p.snap.status["RejectedFrames"] - before == len(bad), rig.gw.stats
+    assert p.snap.status["State"] == STATE_RUNNING
+    assert_tracks(rig, tau)
+    r = rig.gw.stats.rejected
+    assert r["wrong_length"] == 1 and r["bad_checksum"] == 1 and r["repeated_counter"] == 1
+    assert r["unknown_id"] == 1 and r["error_frame"] == 1
+
+
+class _Wild:
+    """A stepper gone wrong: NaN and out-of-limit outputs (what the last line of defence is for)."""
+
+    def __init__(self, vessel: Vessel) -> None:
+        self.m, self.dt, self.description, self.vessel = vessel.m, T, "wild", vessel
+        self.k = 0
+
+    def limits(self) -> tuple[list[float], list[float], list[float], list[float]]:
+        v = self.vessel
+        return list(v.u_min), list(v.u_max), list(v.alpha_min), list(v.alpha_max)
+
+    def step(self, tau: np.ndarray, faults: np.ndarray) -> StepResult:
+        self.k += 1
+        u = np.array([2e5, -5.0, np.nan, 5e4])
+        a = np.array([1.0, -1.0, 0.1, np.inf])
+        return StepResult(u, a, 0, 1, 1.0, 1.0, np.zeros(3))
+
+    def close(self) -> None:
+        pass
+
+
+def test_last_line_clamp_counts_and_never_sends_outside_limits() -> None:
+    v = load_vessel()
+    for rig in _start(stepper=_Wild(v)):
+        rig.drive((1000.0, 0.0, 0.0), 4)
+        u, a = rig.peer.thrusts_azimuths()
+        assert np.all(u >= v.u_min) and np.all(u <= v.u_max) and np.all(np.abs(a) <= v.alpha_max)
+        assert list(u) == [100000.0, 0.0, 0.0, 50000.0]
+        assert rig.peer.snap.diag["ClampEvents"] >= 4
+        assert rig.gw.stats.clamp_events >= 4
+
+
+def test_bus_loss_keeps_running_and_reconnects(rig: Rig) -> None:
+    tau = (50000.0, 0.0, 0.0)
+    rig.drive(tau, 3)
+    assert rig.gw.link.bus is not None
+    rig.gw.link.bus.shutdown()  # the link dies under the gateway: its next send fails
+    rig.peer.pump(0.6)
+    assert rig.gw.stats.bus_failures >= 1
+    assert rig.thread.is_alive()
+    rig.drive(tau, 6)
+    assert rig.gw.stats.bus_recoveries >= 1
+    assert rig.peer.snap.diag["BusRecoveries"] >= 1
+    assert rig.peer.snap.status["State"] == STATE_RUNNING
+
+
+def test_stop_sends_final_zero_thrust() -> None:
+    for rig in _start():
+        rig.drive((100000.0, 0.0, 0.0), 4)
+        rig.gw.stop()
+        rig.thread.join(2.0)
+        rig.peer.pump(0.05)
+        assert rig.peer.snap.status["State"] == STATE_STOPPING
+        assert np.all(rig.peer.thrusts_azimuths()[0] == 0)
+
+
+def test_fixed_trigger_runs_on_the_clock() -> None:
+    for rig in _start(trigger="fixed"):
+        t0 = time.monotonic()
+        n0 = rig.peer.snap.status_count
+        rig.drive((100000.0, 0.0, 0.0), 10)
+        rate = (rig.peer.snap.status_count - n0) / (time.monotonic() - t0)
+        assert 0.8 / T <= rate <= 1.2 / T
+        assert rig.gw.stats.tau_cycles == 0
