@@ -35,7 +35,7 @@ class Scenario:
         return replace(self, **changes)
 
     def time(self, dt: float) -> Array:
-        return np.arange(round(self.duration / dt) + 1) * dt
+        return np.arange(round(self.duration / dt) + 1, dtype=np.float64) * dt
 
     def commands(self, vessel: Vessel, t: Array) -> Array:
         """tau(t), shape (len(t), 3)."""

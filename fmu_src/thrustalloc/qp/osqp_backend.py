@@ -18,7 +18,7 @@ from .base import QPProblem, QPSolution
 SETTINGS = dict(
     eps_abs=1e-9,
     eps_rel=1e-9,
-    max_iter=20000,
+    max_iter=4000,  # bounded time per sample; a miss is reported and the allocator falls back
     polishing=True,
     polish_refine_iter=5,
     warm_starting=True,

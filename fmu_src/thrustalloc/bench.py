@@ -1,0 +1,192 @@
+"""Benchmark one allocation sample per backend and m, against a reference and the baselines.
+
+Printed, not asserted: medians and p99 of wall time per sample (linearise + build + solve + recover),
+the solver's accuracy against a high-accuracy reference solution of the same QP, and, in the same run,
+the pseudo-inverse and the full NLP per sample (SLSQP) with time and cost ratios.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+
+from .allocator import Allocator
+from .baselines import NonlinearProgram, PseudoInverse, criterion, ring_vessel
+from .qp import BACKENDS, QPProblem
+from .scenario import load_scenario
+from .vessel import Vessel, load_vessel
+
+Array = NDArray[np.float64]
+
+
+def commands(vessel: Vessel, n: int, seed: int = 7) -> Array:
+    """The paper's manoeuvre with a random walk on top, so active sets keep changing."""
+    sc = load_scenario()
+    t = np.arange(n, dtype=np.float64) * vessel.sample_time
+    base = sc.with_(yaw_start=5.0, duration=t[-1]).commands(vessel, t)
+    rng = np.random.default_rng(seed)
+    scale = np.array([0.1, 0.1, 0.3]) * vessel.tau_bound / 4
+    walk = np.cumsum(rng.normal(0, 0.02, (n, 3)), axis=0) * scale
+    return base + walk
+
+
+def reference_solution(p: QPProblem) -> Array:
+    """The same QP by an independent method (SLSQP to 1e-14), for accuracy."""
+    n = p.h.size
+    x0 = np.clip(np.zeros(n), p.lb, p.ub)
+    res = minimize(
+        lambda x: 0.5 * x @ (p.h * x) + p.f @ x, x0, jac=lambda x: p.h * x + p.f, method="SLSQP",
+        bounds=[(lo if np.isfinite(lo) else None, hi if np.isfinite(hi) else None)
+                for lo, hi in zip(p.lb, p.ub, strict=True)],
+        constraints=[{"type": "eq", "fun": lambda x: p.a_eq @ x - p.b_eq, "jac": lambda x: p.a_eq}],
+        options={"ftol": 1e-15, "maxiter": 1000},
+    )
+    return np.asarray(res.x)
+
+
+def _stats(samples: list[float]) -> dict[str, float]:
+    a = np.asarray(samples) * 1e6
+    return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": len(samples)}
+
+
+def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int = 20) -> dict[str, Any]:
+    alloc = Allocator(vessel, backend=backend)
+    times: list[float] = []
+    sol_err = 0.0  # max |x - x_ref| over the scaled QP, mapped back to degrees for the azimuth part
+    rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
+    m = vessel.m
+    for k, tk in enumerate(tau):
+        if k % accuracy_every == 0 and k > 0:
+            # Rebuild the QP this sample will solve, solve it with the backend and the reference.
+            sqp = alloc._sqp  # noqa: SLF001 - the benchmark looks inside on purpose
+            bounds = alloc.sample_bounds(None, vessel.sample_time)
+            p = sqp.build(tk, alloc._lin, alloc._z, alloc._z[m:], bounds)  # noqa: SLF001
+            p = QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy())
+            s = sqp.scaling.copy()
+            x = alloc.backend.solve(p).x
+            ref = reference_solution(p)
+            dalpha, dalpha_ref = (x * s)[m : 2 * m], (ref * s)[m : 2 * m]
+            sol_err = max(sol_err, float(np.degrees(np.abs(dalpha - dalpha_ref)).max()))
+            over = np.maximum((x - p.ub)[m : 2 * m], (p.lb - x)[m : 2 * m]) * s[m : 2 * m]
+            rate_violation_deg = max(rate_violation_deg, float(np.degrees(over.max())))
+        t0 = time.perf_counter()
+        alloc.step(tk)
+        times.append(time.perf_counter() - t0)
+    return {
+        **_stats(times[len(times) // 10 :]),
+        "azimuth_error_vs_reference_deg": sol_err,
+        "raw_rate_bound_violation_deg": max(rate_violation_deg, 0.0),
+    }
+
+
+def bench_baselines(vessel: Vessel, tau: Array, n_nlp: int) -> dict[str, Any]:
+    """Pseudo-inverse and NLP per sample, with the SQP allocator (default backend) on the same commands."""
+    alloc = Allocator(vessel)
+    nlp = NonlinearProgram(vessel)
+    pinv = PseudoInverse(vessel)
+    t_sqp, t_nlp, t_pinv = [], [], []
+    j_sqp, j_nlp = 0.0, 0.0
+    pinv_violations = 0
+    for tk in tau[:n_nlp]:
+        prev = alloc._z[vessel.m :].copy()  # noqa: SLF001
+        t0 = time.perf_counter()
+        r = alloc.step(tk)
+        t_sqp.append(time.perf_counter() - t0)
+        j_sqp += criterion(vessel, alloc.weights, tk, r.alpha, r.u, prev)
+        prev_nlp = nlp.alpha.copy()
+        t0 = time.perf_counter()
+        u, a = nlp(tk)
+        t_nlp.append(time.perf_counter() - t0)
+        j_nlp += criterion(vessel, nlp.weights, tk, a, u, prev_nlp)
+        t0 = time.perf_counter()
+        up, ap = pinv(tk)
+        t_pinv.append(time.perf_counter() - t0)
+        pinv_violations += int(np.any(up > vessel.u_max) or np.any(ap < vessel.alpha_min - 1e-9)
+                               or np.any(ap > vessel.alpha_max + 1e-9))
+    sqp_med = float(np.median(t_sqp))
+    return {
+        "sqp": _stats(t_sqp),
+        "nlp_slsqp": {**_stats(t_nlp), "time_ratio_vs_sqp": float(np.median(t_nlp)) / sqp_med,
+                      "cost_ratio_sqp_over_nlp": j_sqp / j_nlp},
+        "pseudo_inverse": {**_stats(t_pinv), "time_ratio_vs_sqp": float(np.median(t_pinv)) / sqp_med,
+                           "samples_violating_limits_percent": 100.0 * pinv_violations / n_nlp},
+    }
+
+
+def run(ms: list[int], n: int, n_nlp: int, with_fmu: bool) -> dict[str, Any]:
+    base = load_vessel()
+    out: dict[str, Any] = {
+        "machine": {"python": platform.python_version(), "processor": platform.processor() or platform.machine()},
+        "samples": n, "allocation": {}, "baselines": {},
+    }
+    for m in ms:
+        vessel = base if m == base.m else ring_vessel(base, m)
+        tau = commands(vessel, n)
+        out["allocation"][m] = {b: bench_backend(vessel, b, tau) for b in BACKENDS}
+        out["baselines"][m] = bench_baselines(vessel, tau, n_nlp)
+    if with_fmu:
+        from .harness import bench_fmu_overhead
+
+        out["fmu_overhead"] = bench_fmu_overhead(n=n)
+    return out
+
+
+def table(res: dict[str, Any]) -> str:
+    lines = [
+        "One allocation sample (linearise + build + solve + recover), wall time; accuracy of the raw QP",
+        "solution against an independent high-accuracy solve (SLSQP, ftol 1e-15) of the same QP.",
+        "",
+        "| m | backend | median [us] | p99 [us] | azimuth error vs reference [deg] | raw rate-bound violation [deg] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for m, per in res["allocation"].items():
+        for b, r in per.items():
+            lines.append(f"| {m} | {b} | {r['median_us']:.1f} | {r['p99_us']:.1f} | "
+                         f"{r['azimuth_error_vs_reference_deg']:.2e} | {r['raw_rate_bound_violation_deg']:.2e} |")
+    lines += [
+        "",
+        "Baselines on the same commands (default backend for SQP):",
+        "",
+        "| m | SQP median [us] | NLP (SLSQP) median [us] | NLP/SQP time | SQP/NLP cost J | "
+        "pseudo-inverse median [us] | pinv samples violating limits |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for m, r in res["baselines"].items():
+        lines.append(
+            f"| {m} | {r['sqp']['median_us']:.1f} | {r['nlp_slsqp']['median_us']:.0f} | "
+            f"{r['nlp_slsqp']['time_ratio_vs_sqp']:.0f}x | {r['nlp_slsqp']['cost_ratio_sqp_over_nlp']:.4f} | "
+            f"{r['pseudo_inverse']['median_us']:.1f} | "
+            f"{r['pseudo_inverse']['samples_violating_limits_percent']:.0f} % |"
+        )
+    ms = list(res["allocation"])
+    if len(ms) > 1:
+        first, last = ms[0], ms[-1]
+        for b in res["allocation"][first]:
+            growth = res["allocation"][last][b]["median_us"] / res["allocation"][first][b]["median_us"]
+            lines.append(f"\n{b}: time x{growth:.2f} from m={first} to m={last} (m x{int(last) / int(first):.0f})")
+    if "fmu_overhead" in res:
+        lines += ["", "FMU through fmpy (set inputs, doStep, get outputs) beside the bare library call:", ""]
+        lines += [f"- {k}: {v:.2f}" if isinstance(v, float) else f"- {k}: {v}" for k, v in res["fmu_overhead"].items()]
+    return "\n".join(lines)
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--m", type=int, nargs="+", default=[4, 8, 16, 32], help="thruster counts")
+    parser.add_argument("-n", "--samples", type=int, default=3000, help="samples per run")
+    parser.add_argument("--nlp-samples", type=int, default=200, help="samples for the NLP baseline (slow)")
+    parser.add_argument("--no-fmu", action="store_true", help="skip the FMU overhead measurement")
+    parser.add_argument("--json", action="store_true", help="machine-readable output")
+    parser.set_defaults(run=_run)
+
+
+def _run(args: argparse.Namespace) -> int:
+    res = run(args.m, args.samples, min(args.nlp_samples, args.samples), not args.no_fmu)
+    print(json.dumps(res, indent=2) if args.json else table(res))
+    return 0
