@@ -1,0 +1,711 @@
+"""Behaviour of the allocator over sequences of samples: limits always met, faults, bad commands,
+saturation, convergence, state save/restore, both QP backends, singularity avoidance.
+
+Expected values come from the vessel's limits, from B(alpha) u computed here independently, from
+numpy.linalg.det, and from a static best-effort optimum computed with scipy.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import pytest
+from conftest import make_vessel, paper_dict
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from numpy.typing import NDArray
+from scipy.optimize import minimize
+from thrustalloc import Allocation, Allocator, AllocatorState, Status
+from thrustalloc.vessel import Vessel, load_vessel
+
+Array = NDArray[np.float64]
+
+TOL = 1e-9
+
+# osqp's own deprecation notice on every solve (the backend does not pass raise_error): noise here.
+pytestmark = pytest.mark.filterwarnings("ignore:The default value of raise_error:PendingDeprecationWarning")
+PAPER = load_vessel()
+
+
+def _mixed_vessel() -> Vessel:
+    """Two aft azimuths with a full circle, a bow tunnel thruster (both ways, thrust-rate limited) and a
+    fixed reversible main propeller."""
+    d = paper_dict()
+    d["name"] = "mixed"
+
+    def azimuth(name: str, y: float) -> dict[str, Any]:
+        return {
+            "name": name, "type": "azimuth", "x": -20.0, "y": y, "u_min": 0.0, "u_max": 1e5,
+            "alpha_min_deg": -180.0, "alpha_max_deg": 180.0, "rate_max_deg_s": 10.0, "k": 0.015,
+            "alpha_init_deg": 0.0,
+        }
+
+    d["thruster"] = [
+        azimuth("aft_port", -5.0),
+        azimuth("aft_starboard", 5.0),
+        {"name": "bow_tunnel", "type": "fixed", "x": 18.0, "y": 0.0, "u_min": -3e4, "u_max": 3e4,
+         "alpha_deg": 90.0, "k": 0.03, "thrust_rate_max": 1e5},
+        {"name": "main", "type": "fixed", "x": -25.0, "y": 0.0, "u_min": -2e4, "u_max": 8e4,
+         "alpha_deg": 0.0, "k": 0.012},
+    ]
+    return make_vessel(d, source="mixed.toml")
+
+
+MIXED = _mixed_vessel()
+VESSELS = {"paper": PAPER, "mixed": MIXED}
+
+
+def b_matrix(v: Vessel, alpha: Array) -> Array:
+    """B(alpha) from the force and yaw moment of each thruster (independent of the library)."""
+    c, s = np.cos(alpha), np.sin(alpha)
+    return np.array([c, s, v.x * s - v.y * c])
+
+
+def run(alloc: Allocator, tau: Any, n: int, faults: Array | None = None) -> list[Allocation]:
+    return [alloc.step(np.asarray(tau, float), faults) for _ in range(n)]
+
+
+def check_sample(
+    v: Vessel, prev: AllocatorState, tau_cmd: Array, faults: NDArray[np.bool_], dt: float, r: Allocation
+) -> None:
+    """Every invariant one sample must meet, whatever the command."""
+    for name in ("u", "alpha", "tau", "slack"):
+        assert np.all(np.isfinite(getattr(r, name))), (name, r)
+    assert math.isfinite(r.power) and math.isfinite(r.det_bbt)
+    # magnitude, sector and rate limits
+    assert np.all(r.u >= v.u_min - TOL) and np.all(r.u <= v.u_max + TOL), r.u
+    assert np.all(r.alpha >= v.alpha_min - TOL) and np.all(r.alpha <= v.alpha_max + TOL), r.alpha
+    assert np.all(np.abs(r.alpha - prev.alpha) <= v.rate_max * dt + TOL), (r.alpha - prev.alpha, dt)
+    healthy = ~faults
+    du = np.abs(r.u - prev.u)[healthy]
+    assert np.all(du <= (v.thrust_rate_max * dt)[healthy] + TOL), du
+    # faulted thrusters: no thrust in this very sample, azimuth held
+    assert np.all(r.u[faults] == 0.0), r.u
+    np.testing.assert_array_equal(r.alpha[faults], prev.alpha[faults])
+    # fixed thrusters never turn
+    fixed = v.alpha_min == v.alpha_max
+    np.testing.assert_array_equal(r.alpha[fixed], v.alpha_min[fixed])
+    # reported quantities are what they claim to be
+    np.testing.assert_allclose(r.tau, b_matrix(v, r.alpha) @ r.u, rtol=1e-12, atol=1e-9 * v.tau_bound.max())
+    assert r.power == pytest.approx(float(np.sum(v.k * np.abs(r.u) ** 1.5)), rel=1e-12, abs=1e-12)
+    b = b_matrix(v, r.alpha)
+    scale = float(np.sum(b * b) / 3.0) ** 3
+    with np.errstate(all="ignore"):  # LU of an exactly singular B B^T divides by zero, harmlessly
+        det = float(np.linalg.det(b @ b.T))
+    assert r.det_bbt == pytest.approx(det, rel=1e-9, abs=1e-11 * scale)
+    # status flags
+    used = r.tau + r.slack
+    finite = bool(np.all(np.isfinite(tau_cmd)))
+    assert bool(r.status & Status.INPUT_REJECTED) == (not finite)
+    if not finite:
+        np.testing.assert_allclose(used, prev.tau, rtol=1e-12, atol=1e-6)
+    elif not r.status & Status.INPUT_CLAMPED:
+        np.testing.assert_allclose(used, tau_cmd, rtol=1e-12, atol=1e-6)
+    assert bool(r.status & Status.ALL_FAULTED) == bool(faults.all())
+    if faults.all():
+        assert np.all(r.u == 0.0)
+
+
+# --- random sequences ------------------------------------------------------------------------------------
+
+_special = st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1e300, 1e12, -1e9, 5e-324])
+_fraction = st.floats(-1.2, 1.2)  # of the vessel's tau_bound on that axis
+_component = st.one_of(_fraction, _fraction, _fraction, _fraction, _fraction, _fraction, _special,
+                       st.floats(allow_nan=True, allow_infinity=True).map(lambda x: x * 1e-6 + 0.0))
+_command = st.one_of(
+    st.just(None), st.just(None), st.just(None), st.just(None),  # hold the previous command
+    st.tuples(_component, _component, _component),
+)
+
+
+@st.composite
+def _sequences(draw: st.DrawFn, m: int, max_size: int) -> list[tuple[Any, int, float]]:
+    toggles = st.one_of(*(st.just(0),) * 12, st.integers(0, 2**m - 1))
+    dt = st.one_of(st.just(1.0), st.just(1.0), st.floats(0.5, 2.0))
+    return draw(st.lists(st.tuples(_command, toggles, dt), min_size=min(50, max_size), max_size=max_size))
+
+
+@dataclass
+class Case:
+    vessel: str
+    backend: str
+    iterations: int
+    examples: int
+    max_size: int
+
+
+CASES = [
+    Case("paper", "daqp", 1, 40, 200),
+    Case("paper", "daqp", 3, 25, 150),
+    Case("mixed", "daqp", 1, 30, 150),
+    Case("mixed", "daqp", 3, 15, 100),
+    Case("paper", "osqp", 1, 8, 60),
+    Case("mixed", "osqp", 3, 5, 50),
+]
+
+
+@pytest.mark.parametrize("case", CASES, ids=lambda c: f"{c.vessel}-{c.backend}-it{c.iterations}")
+def test_random_sequences_meet_every_limit(case: Case) -> None:
+    v = VESSELS[case.vessel]
+
+    @settings(max_examples=case.examples, deadline=None,
+              suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+    @given(_sequences(v.m, case.max_size))
+    def prop(seq: list[tuple[Any, int, float]]) -> None:
+        alloc = Allocator(v, backend=case.backend, sqp_iterations=case.iterations)
+        faults = np.zeros(v.m, dtype=bool)
+        tau = np.zeros(3)
+        for cmd, toggle, dt_factor in seq:
+            if cmd is not None:
+                tau = np.array([c * b if abs(c) <= 1.2 else c for c, b in zip(cmd, v.tau_bound, strict=True)])
+            faults = faults ^ np.array([(toggle >> i) & 1 == 1 for i in range(v.m)])
+            dt = v.sample_time * dt_factor
+            prev = alloc.get_state()
+            r = alloc.step(tau, faults.copy(), dt)
+            check_sample(v, prev, tau, faults, dt, r)
+
+    prop()
+
+
+# --- faults ----------------------------------------------------------------------------------------------
+
+
+def test_fault_zeroes_thrust_at_once_and_holds_azimuth() -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    tau = np.array([1e5, 0.0, 5e5])
+    run(alloc, tau, 200)
+    before = alloc.get_state()
+    assert before.u[1] > 1e3  # the thruster was working
+    faults = np.array([False, True, False, False])
+    prev = before
+    for _ in range(50):
+        r = alloc.step(tau, faults)
+        check_sample(v, prev, tau, faults, v.sample_time, r)
+        assert r.u[1] == 0.0
+        assert r.alpha[1] == before.alpha[1]
+        prev = alloc.get_state()
+
+
+def test_cleared_fault_brings_thruster_back_within_rate_limits() -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    tau = np.array([2e5, 0.0, 0.0])  # attainable, cheapest shared by all four
+    faults = np.array([True, False, False, False])
+    run(alloc, tau, 100, faults)
+    held = alloc.get_state().alpha[0]
+    assert alloc.get_state().u[0] == 0.0
+    prev = alloc.get_state()
+    none = np.zeros(4, dtype=bool)
+    rs = []
+    for _ in range(300):
+        r = alloc.step(tau, none)
+        check_sample(v, prev, tau, none, v.sample_time, r)
+        prev = alloc.get_state()
+        rs.append(r)
+    assert abs(rs[0].alpha[0] - held) <= v.rate_max[0] * v.sample_time + TOL
+    # the thruster takes its share again, and the command is still met
+    assert rs[-1].u[0] > 0.5 * rs[-1].u[1:].mean()
+    assert np.linalg.norm(rs[-1].slack) <= 1e-3 * np.linalg.norm(tau)
+    assert not rs[-1].status & Status.SATURATED
+
+
+def test_all_faulted() -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    run(alloc, [1e5, 0, 1e5], 50)
+    prev = alloc.get_state()
+    faults = np.ones(4, dtype=bool)
+    r = alloc.step(np.array([1e5, 0, 1e5]), faults)
+    check_sample(v, prev, np.array([1e5, 0, 1e5]), faults, v.sample_time, r)
+    assert r.status & Status.ALL_FAULTED
+    np.testing.assert_array_equal(r.u, np.zeros(4))
+    np.testing.assert_array_equal(r.alpha, prev.alpha)
+    np.testing.assert_allclose(r.slack, [1e5, 0, 1e5])
+    assert r.status & Status.SATURATED  # nothing of the command is produced
+
+
+# --- bad commands ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_command_rejected_last_accepted_kept(bad: float) -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    good = np.array([1.5e5, 1e4, 2e5])
+    run(alloc, good, 100)
+    for axis in range(3):
+        cmd = good.copy()
+        cmd[axis] = bad
+        prev = alloc.get_state()
+        r = alloc.step(cmd)
+        check_sample(v, prev, cmd, np.zeros(4, bool), v.sample_time, r)
+        assert r.status & Status.INPUT_REJECTED
+        np.testing.assert_allclose(r.tau + r.slack, good, rtol=1e-12)
+        # the allocation carries on towards the last good command
+        assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(good)
+    r = alloc.step(good)
+    assert not r.status & Status.INPUT_REJECTED
+
+
+def test_non_finite_first_command_gives_finite_output() -> None:
+    alloc = Allocator(PAPER)
+    prev = alloc.get_state()
+    cmd = np.array([math.nan, 0.0, 0.0])
+    r = alloc.step(cmd)
+    check_sample(PAPER, prev, cmd, np.zeros(4, bool), PAPER.sample_time, r)
+    assert r.status & Status.INPUT_REJECTED
+
+
+@pytest.mark.parametrize("huge", [1e300, -1e300, 1e30, -1e15])
+def test_absurd_command_clamped(huge: float) -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    for axis in range(3):
+        cmd = np.zeros(3)
+        cmd[axis] = huge
+        prev = alloc.get_state()
+        r = alloc.step(cmd)
+        check_sample(v, prev, cmd, np.zeros(4, bool), v.sample_time, r)
+        assert r.status & Status.INPUT_CLAMPED
+        assert not r.status & Status.INPUT_REJECTED
+        assert r.status & Status.SATURATED
+        used = r.tau + r.slack
+        # still beyond anything attainable, on the commanded axis, in the commanded sense
+        assert math.copysign(1.0, used[axis]) == math.copysign(1.0, huge)
+        assert abs(used[axis]) >= v.tau_bound[axis]
+        assert np.all(used[np.arange(3) != axis] == 0.0)
+        # a following NaN repeats the clamped command, not the absurd one
+        r2 = alloc.step(np.array([math.nan, 0.0, 0.0]))
+        np.testing.assert_allclose(r2.tau + r2.slack, used, rtol=1e-12)
+
+
+def test_plain_command_is_not_flagged() -> None:
+    alloc = Allocator(PAPER)
+    rs = run(alloc, [2e5, 0.0, 0.0], 300)
+    assert rs[-1].status == Status.OK
+
+
+def test_bad_step_size_raises() -> None:
+    alloc = Allocator(PAPER)
+    for dt in (0.0, -0.1, math.nan, math.inf):
+        with pytest.raises(ValueError):
+            alloc.step(np.zeros(3), None, dt)
+
+
+# --- saturation ------------------------------------------------------------------------------------------
+
+
+@functools.cache
+def _best_effort(v: Vessel, tau: tuple[float, float, float]) -> float:
+    return _best_effort_slack(v, np.array(tau))
+
+
+def best_effort_slack(v: Vessel, tau: Array) -> float:
+    return _best_effort(v, (float(tau[0]), float(tau[1]), float(tau[2])))
+
+
+def _best_effort_slack(v: Vessel, tau: Array) -> float:
+    """min over the static limits of |tau - B(alpha) u|_Q (no rate limits, power or penalty)."""
+    q = np.asarray(v.weights.Q)
+    m = v.m
+
+    norm = float(tau @ (q * tau))
+
+    def obj(z: Array) -> tuple[float, Array]:
+        u, alpha = z[:m] * v.u_max, z[m:]
+        c, sn = np.cos(alpha), np.sin(alpha)
+        s = tau - b_matrix(v, alpha) @ u
+        db = np.array([-sn, c, v.x * c + v.y * sn])
+        qs = q * s
+        grad = np.concatenate([-2.0 * (b_matrix(v, alpha).T @ qs) * v.u_max, -2.0 * (db.T @ qs) * u])
+        return float(s @ qs) / norm, grad / norm
+
+    bounds = [(lo / hi if hi else 0.0, 1.0) for lo, hi in zip(v.u_min, v.u_max, strict=True)]
+    bounds += list(zip(v.alpha_min, v.alpha_max, strict=True))
+    rng = np.random.default_rng(0)
+    lo, hi = np.array(bounds).T
+    starts = [lo + (hi - lo) * rng.random(2 * m) for _ in range(10)]
+    best = math.inf
+    for z0 in starts:
+        res = minimize(obj, z0, jac=True, bounds=bounds, method="L-BFGS-B",
+                       options={"ftol": 1e-13, "maxiter": 300})
+        best = min(best, float(res.fun))
+    return math.sqrt(best * norm)
+
+
+def q_norm(v: Vessel, s: Array) -> float:
+    return math.sqrt(float(s @ (np.asarray(v.weights.Q) * s)))
+
+
+_IDLE_STALL = (
+    "BUG (local SQP stall at zero thrust): for an idle azimuth (u_i = 0) the force Jacobian column "
+    "u_i dB_i/dalpha of (9) is zero, so the QP sees no benefit in turning it. Here the singularity "
+    "penalty first splays the starboard thrusters to about -21 deg, where thrust would add the wrong yaw; "
+    "they then stay idle there and the yaw error stays ~12 % above the static best effort (all four "
+    "thrusters turned to make yaw)"
+)
+
+SATURATING: dict[str, Any] = {
+    "10x surge": [4e6, 0.0, 0.0],
+    "10x yaw": pytest.param([0.0, 0.0, 1e7], marks=pytest.mark.xfail(strict=True, reason=_IDLE_STALL)),
+    "surge and sway beyond reach": [1e6, 5e5, 0.0],
+    "sway with surge just beyond the sector": [1e5, 5e4, 0.0],
+    "pure sway": [0.0, 1e5, 0.0],
+    "astern (thrust is ahead only)": [-1e5, 0.0, 0.0],
+}
+
+
+@pytest.mark.parametrize("command", list(SATURATING.values()), ids=list(SATURATING))
+def test_unattainable_command_best_effort(command: list[float]) -> None:
+    """SATURATED, finite, limits met, and after the azimuths have had time to turn (the sector is 50 deg at
+    1 deg/s) the achieved force is as close to the command as any allowed (u, alpha) can be."""
+    v = PAPER
+    tau = np.array(command)
+    alloc = Allocator(v)
+    prev = alloc.get_state()
+    none = np.zeros(4, dtype=bool)
+    for _ in range(600):
+        r = alloc.step(tau)
+        check_sample(v, prev, tau, none, v.sample_time, r)
+        assert r.status & Status.SATURATED
+        prev = alloc.get_state()
+    best = best_effort_slack(v, tau)
+    assert q_norm(v, r.slack) <= 1.01 * best + 1e-6 * q_norm(v, tau)
+    # At a least-squares best effort the error is orthogonal to what is achieved, so tau . achieved =
+    # |achieved|^2 >= 0: the achieved force never points away from the command.
+    assert float(r.tau @ tau) >= -1e-9 * float(tau @ tau)
+
+
+_OSQP_SATURATED = (
+    "BUG osqp backend: when the command is unattainable OSQP returns 'primal infeasible' or 'solved "
+    "inaccurate' for the QP (always feasible: the slack is free) on almost every sample, so the allocator "
+    "falls back (SOLVER_FALLBACK) and holds the azimuths instead of turning them towards the command"
+)
+
+
+@pytest.mark.parametrize(
+    "backend", ["daqp", pytest.param("osqp", marks=pytest.mark.xfail(strict=True, reason=_OSQP_SATURATED))]
+)
+def test_saturated_command_keeps_solving(backend: str) -> None:
+    """Saturation is a normal operating condition: the QP must still be solved, and the azimuths must turn
+    to reduce the error."""
+    v = PAPER
+    tau = np.array([1e6, 5e5, 0.0])
+    alloc = Allocator(v, backend=backend)
+    rs = run(alloc, tau, 400)
+    fallbacks = sum(bool(r.status & Status.SOLVER_FALLBACK) for r in rs)
+    assert fallbacks == 0, f"{fallbacks} of {len(rs)} samples fell back"
+    assert q_norm(v, rs[-1].slack) <= 1.01 * best_effort_slack(v, tau)
+
+
+# --- convergence -----------------------------------------------------------------------------------------
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    st.lists(st.floats(-15.0, 15.0), min_size=4, max_size=4),
+    st.lists(st.floats(0.05, 0.6), min_size=4, max_size=4),
+)
+def test_constant_attainable_command_converges(alpha_deg: list[float], u_frac: list[float]) -> None:
+    """tau = B(alpha*) u* for some allowed (alpha*, u*) reachable in 150 samples: met within 400."""
+    v = PAPER
+    tau = b_matrix(v, np.radians(alpha_deg)) @ (np.array(u_frac) * v.u_max)
+    alloc = Allocator(v)
+    rs = run(alloc, tau, 400)
+    r = rs[-1]
+    assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau) + 1.0, (r.slack, tau)
+    assert not r.status & Status.SATURATED
+    assert not any(x.status & Status.SOLVER_FALLBACK for x in rs)
+
+
+def test_sqp_iterations_reach_the_same_limits_and_converge() -> None:
+    """Three SQP iterations per sample: the rate limit still applies per sample, not per iteration."""
+    v = PAPER
+    tau = np.array([1e5, 0.0, 5e5])
+    one, three = Allocator(v), Allocator(v, sqp_iterations=3)
+    prev1, prev3 = one.get_state(), three.get_state()
+    none = np.zeros(4, dtype=bool)
+    for _ in range(300):
+        r1, r3 = one.step(tau), three.step(tau)
+        check_sample(v, prev1, tau, none, v.sample_time, r1)
+        check_sample(v, prev3, tau, none, v.sample_time, r3)
+        prev1, prev3 = one.get_state(), three.get_state()
+    assert np.linalg.norm(r3.slack) <= 1e-3 * np.linalg.norm(tau)
+    # a better-converged SQP never ends up with a worse criterion than a single iteration
+    assert r3.power <= 1.05 * r1.power
+
+
+def test_sqp_iterations_must_be_positive() -> None:
+    with pytest.raises(ValueError):
+        Allocator(PAPER, sqp_iterations=0)
+
+
+# --- state ----------------------------------------------------------------------------------------------
+
+
+def _random_commands(n: int, seed: int) -> list[Array]:
+    rng = np.random.default_rng(seed)
+    out, tau = [], np.array([1e5, 0.0, 0.0])
+    for _ in range(n):
+        if rng.random() < 0.1:
+            tau = rng.uniform(-0.5, 0.5, 3) * PAPER.tau_bound
+        out.append(tau)
+    return out
+
+
+def _same(a: Allocation, b: Allocation) -> None:
+    for name in ("u", "alpha", "tau", "slack"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
+    assert a.status == b.status and a.power == b.power and a.det_bbt == b.det_bbt
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_state_restore_continues_bit_identically(backend: str) -> None:
+    cmds = _random_commands(120, seed=11)
+    alloc = Allocator(PAPER, backend=backend)
+    faults = np.zeros(4, dtype=bool)
+    for tau in cmds[:60]:
+        alloc.step(tau, faults)
+    saved = alloc.get_state().to_bytes()
+    ref = [alloc.step(tau, faults) for tau in cmds[60:]]
+    # into a fresh allocator, through bytes
+    other = Allocator(PAPER, backend=backend)
+    other.set_state(AllocatorState.from_bytes(saved))
+    for tau, r in zip(cmds[60:], ref, strict=True):
+        _same(other.step(tau, faults), r)
+    # and back into the same allocator
+    alloc.set_state(AllocatorState.from_bytes(saved))
+    for tau, r in zip(cmds[60:], ref, strict=True):
+        _same(alloc.step(tau, faults), r)
+
+
+def test_state_bytes_round_trip_and_rejects_garbage() -> None:
+    alloc = Allocator(PAPER)
+    run(alloc, [1e5, 2e4, 3e5], 30)
+    st_ = alloc.get_state()
+    back = AllocatorState.from_bytes(st_.to_bytes())
+    for name in ("alpha", "u", "tau"):
+        np.testing.assert_array_equal(getattr(back, name), getattr(st_, name))
+    data = st_.to_bytes()
+    for bad in (data[:-1], b"XXXX" + data[4:], data + b"\0", data[:8]):
+        with pytest.raises(ValueError):
+            AllocatorState.from_bytes(bad)
+    with pytest.raises(ValueError):
+        Allocator(MIXED).set_state(AllocatorState(np.zeros(3), np.zeros(3), np.zeros(3)))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG AllocatorState.from_bytes: data shorter than the 8-byte header (e.g. b'' from an empty "
+    "FMU state or CAN payload) raises struct.error, not the documented ValueError",
+)
+@pytest.mark.parametrize("bad", [b"", b"TAS1"])
+def test_state_from_short_bytes_is_value_error(bad: bytes) -> None:
+    with pytest.raises(ValueError):
+        AllocatorState.from_bytes(bad)
+
+
+def test_get_state_is_a_copy() -> None:
+    alloc = Allocator(PAPER)
+    run(alloc, [1e5, 0, 0], 5)
+    s = alloc.get_state()
+    s.alpha[:] = 99.0
+    assert np.all(np.abs(alloc.get_state().alpha) <= PAPER.alpha_max)
+
+
+def test_reset_restores_initial_state() -> None:
+    v = PAPER
+    cmds = _random_commands(80, seed=5)
+    fresh = Allocator(v)
+    ref = [fresh.step(t) for t in cmds]
+    alloc = Allocator(v)
+    for t in cmds[:50]:
+        alloc.step(t)
+    alloc.reset()
+    s = alloc.get_state()
+    np.testing.assert_array_equal(s.alpha, v.alpha_init)
+    np.testing.assert_array_equal(s.u, v.u_init)
+    np.testing.assert_array_equal(s.tau, np.zeros(3))
+    for t, r in zip(cmds, ref, strict=True):
+        _same(alloc.step(t), r)
+
+
+def test_reset_to_given_point_is_clipped_into_limits() -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    alloc.reset(alpha=np.array([1.0, -1.0, 0.1, 0.0]), u=np.array([-5.0, 2e5, 5e4, 0.0]))
+    s = alloc.get_state()
+    np.testing.assert_array_equal(s.alpha, np.clip([1.0, -1.0, 0.1, 0.0], v.alpha_min, v.alpha_max))
+    np.testing.assert_array_equal(s.u, np.clip([-5.0, 2e5, 5e4, 0.0], v.u_min, v.u_max))
+
+
+# --- backends --------------------------------------------------------------------------------------------
+
+STEADY = {
+    "surge and yaw": [1e5, 0.0, 5e5],
+    "pure surge": [2e5, 0.0, 0.0],
+    "surge, sway, yaw": [1.5e5, 2e4, -3e5],
+}
+_OSQP_NO_CONVERGENCE = (
+    "BUG osqp backend: on the attainable steady command (1.5e5 N, 2e4 N, -3e5 Nm) OSQP ends most samples "
+    "with 'maximum iterations reached' / 'primal infeasible inaccurate' (SOLVER_FALLBACK), the azimuths "
+    "stay within 0.1 deg of the start and the 2e4 N sway is never produced, while daqp meets the command"
+)
+
+
+@pytest.mark.parametrize(
+    "command",
+    [
+        STEADY["surge and yaw"],
+        STEADY["pure surge"],
+        pytest.param(
+            STEADY["surge, sway, yaw"], marks=pytest.mark.xfail(strict=True, reason=_OSQP_NO_CONVERGENCE)
+        ),
+    ],
+    ids=list(STEADY),
+)
+def test_backends_agree_on_steady_command(command: list[float]) -> None:
+    v = PAPER
+    tau = np.array(command)
+    final = {}
+    for backend in ("daqp", "osqp"):
+        alloc = Allocator(v, backend=backend)
+        prev = alloc.get_state()
+        none = np.zeros(4, dtype=bool)
+        for _ in range(600):
+            r = alloc.step(tau)
+            check_sample(v, prev, tau, none, v.sample_time, r)
+            prev = alloc.get_state()
+        final[backend] = r
+    rd, ro = final["daqp"], final["osqp"]
+    for r in rd, ro:
+        assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau)
+    np.testing.assert_allclose(ro.tau, rd.tau, atol=1e-3 * float(np.linalg.norm(tau)))
+    np.testing.assert_allclose(ro.alpha, rd.alpha, atol=math.radians(0.5))
+    np.testing.assert_allclose(ro.u, rd.u, atol=0.01 * v.u_max.max())
+    assert ro.power == pytest.approx(rd.power, rel=0.01)
+
+
+_OSQP_ATTAINABLE = _OSQP_NO_CONVERGENCE + "; every such sample is a SOLVER_FALLBACK with the azimuths held"
+
+
+@pytest.mark.parametrize(
+    "backend", ["daqp", pytest.param("osqp", marks=pytest.mark.xfail(strict=True, reason=_OSQP_ATTAINABLE))]
+)
+def test_backend_solves_every_sample_of_attainable_command(backend: str) -> None:
+    alloc = Allocator(PAPER, backend=backend)
+    rs = run(alloc, STEADY["surge, sway, yaw"], 600)
+    fallbacks = [i for i, r in enumerate(rs) if r.status & Status.SOLVER_FALLBACK]
+    assert not fallbacks, f"{len(fallbacks)} fallbacks, first at sample {fallbacks[0]}"
+
+
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
+def test_backend_meets_limits_exactly_at_active_bounds(backend: str) -> None:
+    """A command that drives azimuths to the sector edge and thrusters to u_max: bounds hold exactly."""
+    v = PAPER
+    alloc = Allocator(v, backend=backend)
+    tau = np.array([3e5, 1.4e5, 0.0])  # close to (cos 25, sin 25) x 4 u_max: needs the sector edge
+    prev = alloc.get_state()
+    none = np.zeros(4, dtype=bool)
+    for _ in range(400):
+        r = alloc.step(tau)
+        check_sample(v, prev, tau, none, v.sample_time, r)
+        assert np.all(r.u <= v.u_max) and np.all(r.u >= v.u_min)
+        assert np.all(r.alpha <= v.alpha_max) and np.all(r.alpha >= v.alpha_min)
+        assert np.all(np.abs(r.alpha - prev.alpha) <= v.rate_max * v.sample_time * (1 + 1e-12))
+        prev = alloc.get_state()
+
+
+def test_unknown_backend() -> None:
+    with pytest.raises(ValueError, match="backend"):
+        Allocator(PAPER, backend="cplex")
+
+
+# --- singularity avoidance -------------------------------------------------------------------------------
+
+
+def test_singularity_avoidance_leaves_the_singular_start() -> None:
+    """From all azimuths 0 (det = 0, gradient exactly 0) with a pure surge command, for which parallel
+    thrusters are power-optimal: with rho > 0 the azimuths splay and det grows; with rho = 0 nothing
+    pushes them and they stay exactly parallel, at lower power (the paper's 1-2 %)."""
+    v = PAPER
+    tau = np.array([2e5, 0.0, 0.0])
+    avoid = Allocator(v)
+    plain = Allocator(v, weights=v.weights.with_rho(0.0))
+    assert avoid.get_state().alpha.tolist() == [0.0] * 4
+    ra = run(avoid, tau, 300)
+    rp = run(plain, tau, 300)
+    dets = [r.det_bbt for r in ra]
+    assert dets[0] > 0.0
+    assert dets[50] > dets[5] > dets[0]
+    assert dets[-1] > 100.0 * dets[0]
+    assert all(r.det_bbt == 0.0 for r in rp)
+    assert all(np.all(r.alpha == 0.0) for r in rp)
+    for r in ra[-1], rp[-1]:
+        assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau)
+    assert rp[-1].power <= ra[-1].power <= 1.10 * rp[-1].power
+
+
+def test_singularity_escape_is_deterministic() -> None:
+    rs1 = run(Allocator(PAPER), [2e5, 0.0, 0.0], 20)
+    rs2 = run(Allocator(PAPER), [2e5, 0.0, 0.0], 20)
+    for a, b in zip(rs1, rs2, strict=True):
+        _same(a, b)
+
+
+# --- mixed vessel ----------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("sway", [2e4, -2e4])
+def test_tunnel_thruster_pushes_both_ways(sway: float) -> None:
+    v = MIXED
+    tau = np.array([0.0, sway, 0.0])
+    alloc = Allocator(v)
+    prev = alloc.get_state()
+    none = np.zeros(v.m, dtype=bool)
+    for _ in range(300):
+        r = alloc.step(tau)
+        check_sample(v, prev, tau, none, v.sample_time, r)
+        prev = alloc.get_state()
+    assert not r.status & Status.SATURATED
+    assert np.all(np.abs(r.slack) <= 1e-3 * abs(sway) * np.array([1.0, 1.0, 20.0]))  # yaw: a 20 m lever
+    tunnel = [t.name for t in v.thrusters].index("bow_tunnel")
+    # pure sway with no yaw needs sway at the bow in the commanded sense (the aft azimuths alone would yaw)
+    assert math.copysign(1.0, r.u[tunnel]) == math.copysign(1.0, sway)
+    assert abs(r.u[tunnel]) > 0.1 * abs(sway)
+
+
+def test_mixed_vessel_fixed_thrusters_never_turn_and_reverse() -> None:
+    v = MIXED
+    alloc = Allocator(v)
+    none = np.zeros(v.m, dtype=bool)
+    fixed = v.alpha_min == v.alpha_max
+    main = [t.name for t in v.thrusters].index("main")
+    prev = alloc.get_state()
+    rs = []
+    for tau in ([1e5, 0.0, 0.0], [-1.5e4, 0.0, 0.0], [0.0, 0.0, 3e5], [5e4, 1e4, -2e5]):
+        for _ in range(200):
+            r = alloc.step(np.array(tau))
+            check_sample(v, prev, np.array(tau), none, v.sample_time, r)
+            np.testing.assert_array_equal(r.alpha[fixed], v.alpha_init[fixed])
+            prev = alloc.get_state()
+        rs.append(r)
+        assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau)
+    # astern within the reversible main propeller's reach: it reverses
+    assert rs[1].u[main] < 0
+
+
+@pytest.mark.xfail(strict=True, reason=_IDLE_STALL.split(". Here")[0] + (
+    ". Here the aft azimuths (full circle, 10 deg/s) sit idle pointing ahead while the command is astern "
+    "beyond the main propeller's -20 kN: they never turn round, and 10 kN stays unattained after 60 s"))
+def test_idle_azimuths_turn_round_for_an_attainable_astern_command() -> None:
+    v = MIXED
+    alloc = Allocator(v)
+    run(alloc, [1e5, 0.0, 0.0], 100)
+    rs = run(alloc, [-3e4, 0.0, 0.0], 600)  # attainable: turning 180 deg takes 18 s
+    assert np.linalg.norm(rs[-1].slack) <= 1e-3 * 3e4
