@@ -78,7 +78,7 @@ class OsqpBackend:
                 self._solver.update(Px=self._h.copy(), Px_idx=np.arange(n))
             self._solver.update(q=problem.f, Ax=self._a_values(problem), l=lo, u=up)
         assert self._solver is not None
-        res = self._solver.solve()
+        res = self._solver.solve(raise_error=False)  # a miss is a status here, not an exception
         x = np.asarray(res.x, dtype=float)
         status = str(res.info.status)
         ok = status == "solved" and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
