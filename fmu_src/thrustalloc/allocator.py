@@ -15,7 +15,7 @@ import struct
 from dataclasses import dataclass, replace
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from .cost import power
 from .qp import DEFAULT_BACKEND, make_backend
@@ -106,7 +106,7 @@ class Allocator:
         self.reset()
 
     # --- state -----------------------------------------------------------------------------------------
-    def reset(self, alpha: Array | None = None, u: Array | None = None) -> None:
+    def reset(self, alpha: ArrayLike | None = None, u: ArrayLike | None = None) -> None:
         v = self.vessel
         a = v.alpha_init if alpha is None else np.asarray(alpha, float)
         uu = v.u_init if u is None else np.asarray(u, float)
@@ -165,7 +165,7 @@ class Allocator:
             lo[idx + m] = hi[idx + m] = z[idx + m]
         return SampleBounds(lo, hi)
 
-    def step(self, tau: Array, faults: Array | None = None, dt: float | None = None) -> Allocation:
+    def step(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> Allocation:
         v, m = self.vessel, self._m
         dt = v.sample_time if dt is None else float(dt)
         if not (math.isfinite(dt) and dt > 0):
