@@ -185,6 +185,16 @@ class ThrustAllocatorSlave(Fmi2Slave):
         self._tau_vrs = [self._by_key["tau", j] for j in range(3)]
         self._fault_vrs = [self._by_key["fault", i] for i in range(m)]
         self._out = {f: [vr for vr, v in enumerate(self.variables) if v.key[0] == f] for f in _OUTPUT_FIELDS}
+        # The hot path moves inputs and outputs as slices: interface() lays them out contiguously, tau then
+        # faults, then per thruster (thrust, azimuth), achieved, slack, power, det, status, iterations.
+        self._tau_slice = slice(self._tau_vrs[0], self._tau_vrs[0] + 3)
+        self._fault_slice = slice(self._fault_vrs[0], self._fault_vrs[0] + m)
+        first_out = self._out["thrust"][0]
+        self._out_slice = slice(first_out, first_out + 2 * m + 10)
+        assert self._tau_vrs == list(range(3)) and self._fault_vrs == list(range(3, 3 + m))
+        assert [vr for vr, v in enumerate(self.variables) if v.causality == "output"] == list(
+            range(first_out, first_out + 2 * m + 10))
+        assert self._out["azimuth"][0] == first_out + 1 and self._out["achieved"][0] == first_out + 2 * m
         self.allocator = Allocator(self.vessel)
         self._initialized = False
         self._weights_dirty = False
@@ -295,16 +305,16 @@ class ThrustAllocatorSlave(Fmi2Slave):
         if self._weights_dirty:
             self._apply_weights()
         v = self._values
-        tau = np.array([v[r] for r in self._tau_vrs], dtype=float)
-        faults = [bool(v[r]) for r in self._fault_vrs]
+        tau = np.array(v[self._tau_slice], dtype=float)
+        faults = v[self._fault_slice]
         if faults != self._last_faults:
-            self._log_faults(current_time, faults)
+            self._log_faults(current_time, faults)  # type: ignore[arg-type]
         try:
             res = self.allocator.step(tau, np.array(faults, dtype=bool), dt=step_size)
         except Exception:  # noqa: BLE001 - a co-simulation must go on: hold a safe command instead
             self.log(f"t={current_time:g}: allocator failed, holding the previous command with faulted "
                      f"thrusters at zero:\n{traceback.format_exc()}", Fmi2Status.error)
-            self._hold_safe(faults)
+            self._hold_safe(faults)  # type: ignore[arg-type]
             return True
         self._write_outputs(res)
         if res.status != self._last_status:
@@ -437,19 +447,11 @@ class ThrustAllocatorSlave(Fmi2Slave):
             v[o["azimuth"][i]] = float(st.alpha[i])
 
     def _write_outputs(self, res: Allocation) -> None:
-        v, o = self._values, self._out
-        for r, x in zip(o["thrust"], res.u.tolist(), strict=True):
-            v[r] = x
-        for r, x in zip(o["azimuth"], res.alpha.tolist(), strict=True):
-            v[r] = x
-        for r, x in zip(o["achieved"], res.tau.tolist(), strict=True):
-            v[r] = x
-        for r, x in zip(o["slack"], res.slack.tolist(), strict=True):
-            v[r] = x
-        v[o["power"][0]] = float(res.power)
-        v[o["det"][0]] = float(res.det_bbt)
-        v[o["status"][0]] = int(res.status)
-        v[o["iterations"][0]] = int(res.iterations)
+        per_thruster = [x for pair in zip(res.u.tolist(), res.alpha.tolist(), strict=True) for x in pair]
+        self._values[self._out_slice] = (
+            per_thruster + res.tau.tolist() + res.slack.tolist()
+            + [float(res.power), float(res.det_bbt), int(res.status), int(res.iterations)]
+        )
 
     def _hold_safe(self, faults: list[bool]) -> None:
         """Previous azimuths and thrusts (within limits), faulted thrusters at zero; state unchanged."""

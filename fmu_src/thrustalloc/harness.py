@@ -260,14 +260,11 @@ class FmuInstance:
     def step(self, tau: ArrayLike, faults: ArrayLike | None = None, h: float | None = None) -> int:
         """Set the inputs, do one step from self.time; the fmi2Status of doStep (0 OK, 2 discard)."""
         c = self.fmu.component
-        tv = self._in_tau_val
-        tv[0], tv[1], tv[2] = (float(x) for x in np.asarray(tau, dtype=float).reshape(3))
-        self._set_real(c, self._in_tau, 3, tv)
+        self._in_tau_val[0:3] = np.asarray(tau, dtype=float).reshape(3).tolist()
+        self._set_real(c, self._in_tau, 3, self._in_tau_val)
         if faults is not None:
-            fv = self._in_fault_val
-            for i, f in enumerate(np.asarray(faults, dtype=bool).reshape(self.m)):
-                fv[i] = 1 if f else 0
-            self._set_bool(c, self._in_fault, self.m, fv)
+            self._in_fault_val[0 : self.m] = np.asarray(faults, dtype=bool).reshape(self.m).tolist()
+            self._set_bool(c, self._in_fault, self.m, self._in_fault_val)
         hh = self.sample_time if h is None else float(h)
         status = int(self._do_step(c, self.time, hh, 1))
         if status == 0:
