@@ -1,11 +1,237 @@
-"""Benchmark: tau-frame-to-last-setpoint latency and CPU use at 10, 50 and 100 Hz (placeholder)."""
+"""Benchmark the gateway: tau-frame-to-last-setpoint latency (median, p99) and CPU use at 10/50/100 Hz.
+
+The gateway runs as its own process, with the FMU, on python-can's `udp_multicast` interface (a host
+bus across processes; timings inside the emulated vcan VM mean nothing). This process plays the DP
+controller at the sample rate and reads the setpoints back. Two latencies are reported:
+
+- gateway: from the tau frame's kernel receive timestamp in the gateway to the return of the last
+  setpoint's send() (the gateway measures it and reports it in GatewayTiming.LatencyUs);
+- end to end: from this process's send() of tau to the kernel receive timestamp of the last setpoint
+  here (adds the bus transport both ways).
+
+CPU is the gateway process's user+system time over the measuring window, in % of one core.
+"""
+
+from __future__ import annotations
 
 import argparse
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Any
+
+import can
+import numpy as np
+
+from .codec import Codec
+from .config import DEFAULT_DBC
+
+TARGET_P99_MS = 2.0
+GROUP = "239.74.163.2"
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    pass
+    p.add_argument("--rates", type=float, nargs="+", default=[10.0, 50.0, 100.0], help="cycle rates in Hz")
+    p.add_argument("--duration", type=float, default=8.0, help="measuring window per run, s (default 8)")
+    p.add_argument("--warmup", type=float, default=1.0, help="warm-up before measuring, s (default 1)")
+    p.add_argument(
+        "--triggers",
+        nargs="+",
+        choices=("tau", "fixed"),
+        default=["tau", "fixed"],
+        help="loop timing modes to measure (default both)",
+    )
+    p.add_argument("--fmu", help="FMU to run (default: build the paper vessel's into a temp dir)")
+    p.add_argument("--rt-priority", type=int, default=0, help="run the gateway under SCHED_FIFO (default off)")
+    p.add_argument("--port", type=int, default=0, help="udp_multicast port (default: one per run)")
+    p.add_argument("--json", action="store_true", help="print machine-readable JSON instead of a table")
+
+
+def _cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _pct(xs: list[float], q: float) -> float:
+    return float(np.percentile(np.array(xs), q)) if xs else math.nan
+
+
+def _summary(xs_s: list[float]) -> dict[str, float]:
+    ms = [x * 1e3 for x in xs_s]
+    return {"n": len(ms), "median_ms": _pct(ms, 50), "p99_ms": _pct(ms, 99), "max_ms": max(ms) if ms else math.nan}
+
+
+def bench_one(
+    fmu: Path, rate: float, trigger: str, duration: float, warmup: float, port: int, rt_priority: int = 0
+) -> dict[str, Any]:
+    T = 1.0 / rate
+    codec = Codec.load(DEFAULT_DBC, 4)
+    last_sp = codec.setpoints[-1].frame_id
+    with tempfile.TemporaryDirectory(prefix="gwbench") as tmp:
+        ini = Path(tmp) / "can.ini"
+        # The python-can config file route, as a user would configure a bus.
+        ini.write_text(f"[default]\ninterface = udp_multicast\nchannel = {GROUP}\nport = {port}\n")
+        stats = Path(tmp) / "stats.json"
+        cmd = [
+            sys.executable,
+            "-m",
+            "thrustalloc_gateway.cli",
+            "run",
+            "--fmu",
+            str(fmu),
+            "--sample-time",
+            repr(T),
+            "--trigger",
+            trigger,
+            "--can-config",
+            str(ini),
+            "--stats-json",
+            str(stats),
+            "--rt-priority",
+            str(rt_priority),
+        ]
+        bus = can.Bus(interface="udp_multicast", channel=GROUP, port=port)
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        try:
+            res = _measure(bus, codec, proc.pid, T, duration, warmup, last_sp)
+        finally:
+            proc.terminate()
+            try:
+                _, err = proc.communicate(timeout=20)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                _, err = proc.communicate()
+            bus.shutdown()
+        gw_stats = json.loads(stats.read_text()) if stats.exists() else {}
+    res.update(rate_hz=rate, trigger=trigger, rt_priority=rt_priority, gateway_stats=gw_stats)
+    if proc.returncode not in (0, None):
+        res["gateway_stderr"] = err[-2000:]
+    return res
+
+
+def _measure(
+    bus: can.BusABC, codec: Codec, pid: int, T: float, duration: float, warmup: float, last_sp: int
+) -> dict[str, Any]:
+    from .peer import Peer
+
+    peer = Peer(bus, codec)
+    peer.wait_status(60.0)
+    internal: list[float] = []
+    e2e: list[float] = []
+    status_missed: list[float] = []
+    t_start = time.monotonic()
+    t_measure = t_start + warmup
+    t_end = t_measure + duration
+    cpu0 = wall0 = None
+    k = 0
+    sent_wall: float | None = None
+    next_send = time.monotonic()
+    while True:
+        now = time.monotonic()
+        if now >= t_end:
+            break
+        measuring = now >= t_measure
+        if measuring and cpu0 is None:
+            cpu0, wall0 = _cpu_seconds(pid), time.monotonic()
+        if now >= next_send:
+            # A slowly varying command, on the DBC's grid, so every cycle does real allocation work.
+            x = round(60000 + 30000 * math.sin(0.7 * k * T), -2)
+            n = round(80000 * math.sin(0.3 * k * T), -3)
+            t_send = time.time()
+            peer.send_tau(x, 0.0, n)
+            sent_wall = t_send if measuring else None
+            k += 1
+            next_send += T
+            if next_send < now:  # fell behind: do not burst
+                next_send = now + T
+            continue
+        msg = bus.recv(timeout=max(0.0, min(next_send, t_end) - now))
+        if msg is None:
+            continue
+        name = peer.absorb(msg)
+        if msg.arbitration_id == last_sp and sent_wall is not None:
+            e2e.append(float(msg.timestamp) - sent_wall)
+            sent_wall = None
+        elif name == "GatewayTiming" and measuring and peer.snap.timing.get("LatencyUs", 0) > 0:
+            internal.append(peer.snap.timing["LatencyUs"] * 1e-6)
+        elif name == "GatewayStatus" and measuring:
+            status_missed.append(peer.snap.status["MissedDeadlines"])
+    cpu = (_cpu_seconds(pid) - cpu0) / (time.monotonic() - wall0) * 100 if cpu0 is not None and wall0 else math.nan
+    missed = int(status_missed[-1] - status_missed[0]) if len(status_missed) > 1 else 0
+    return {
+        "tau_frames": k,
+        "gateway_latency": _summary(internal),
+        "end_to_end_latency": _summary(e2e),
+        "cpu_percent": cpu,
+        "missed_deadlines_in_window": missed,
+    }
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.fmu:
+        fmu = Path(args.fmu)
+        tmpdir = None
+    else:
+        from thrustalloc.fmu_build import build_fmu
+
+        tmpdir = tempfile.TemporaryDirectory(prefix="gwbench-fmu")
+        fmu = build_fmu(None, tmpdir.name).fmu
+    results = []
+    base = args.port or 42000 + os.getpid() % 10000
+    try:
+        for i, (trigger, rate) in enumerate((t, r) for t in args.triggers for r in args.rates):
+            port = args.port or base + i  # a fresh port per run: no stale frames from the previous one
+            r = bench_one(fmu, rate, trigger, args.duration, args.warmup, port, args.rt_priority)
+            results.append(r)
+            if not args.json:
+                _print_row(r, header=i == 0)
+    finally:
+        if tmpdir is not None:
+            tmpdir.cleanup()
+    tau100 = [r for r in results if r["trigger"] == "tau" and r["rate_hz"] == 100.0]
+    host: dict[str, Any] = {
+        "machine": platform.machine(),
+        "python": platform.python_version(),
+        "cpus": os.cpu_count(),
+        "loadavg_1min": os.getloadavg()[0],
+    }
+    out: dict[str, Any] = {
+        "host": host,
+        "bus": f"udp_multicast {GROUP}",
+        "fmu": str(fmu),
+        "target": {
+            "p99_ms_at_100Hz": TARGET_P99_MS,
+            "met": bool(tau100) and tau100[0]["gateway_latency"]["p99_ms"] <= TARGET_P99_MS,
+        },
+        "results": results,
+    }
+    if args.json:
+        print(json.dumps(out, indent=2))
+    else:
+        print(
+            f"target p99 <= {TARGET_P99_MS} ms at 100 Hz (trigger tau, gateway latency): "
+            f"{'met' if out['target']['met'] else 'NOT met'}; load average {host['loadavg_1min']:.2f} "
+            f"on {host['cpus']} CPUs"
+        )
     return 0
+
+
+def _print_row(r: dict[str, Any], header: bool) -> None:
+    if header:
+        print(
+            f"{'trigger':>7} {'Hz':>5} {'gateway median/p99 ms':>22} {'end-to-end median/p99 ms':>25} "
+            f"{'CPU %':>6} {'missed':>6}"
+        )
+    g, e = r["gateway_latency"], r["end_to_end_latency"]
+    print(
+        f"{r['trigger']:>7} {r['rate_hz']:>5.0f} {g['median_ms']:>10.3f} / {g['p99_ms']:<9.3f}"
+        f" {e['median_ms']:>12.3f} / {e['p99_ms']:<10.3f} {r['cpu_percent']:>6.1f} "
+        f"{r['missed_deadlines_in_window']:>6d}",
+        flush=True,
+    )

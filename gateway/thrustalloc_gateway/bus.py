@@ -32,9 +32,7 @@ def resolve_bus_config(
     context: str | None = None,
 ) -> dict[str, Any]:
     given: dict[str, Any] = {
-        k: v
-        for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate))
-        if v is not None
+        k: v for k, v in (("interface", interface), ("channel", channel), ("bitrate", bitrate)) if v is not None
     }
     merged = dict(given)
     # Same sources and order as can.util.load_config; done here so a missing interface falls back to our

@@ -50,9 +50,7 @@ log = logging.getLogger("thrustalloc_gateway")
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("gateway configuration (override the --config file)")
-    g.add_argument(
-        "--config", metavar="TOML", help="gateway config file (e.g. models/gateway/paper_4azimuth.toml)"
-    )
+    g.add_argument("--config", metavar="TOML", help="gateway config file (e.g. models/gateway/paper_4azimuth.toml)")
     g.add_argument("--fmu", metavar="FILE", help="allocator FMU built by `thrustalloc build-fmu`")
     g.add_argument("--dbc", metavar="FILE", help="DBC file (default models/can/thrustalloc.dbc)")
     g.add_argument("--vessel", metavar="NAME|TOML", help="vessel; with an FMU it must match the FMU's")
@@ -61,9 +59,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
         choices=("fmu", "library"),
         help="fmu (default, the validated artifact) or library (development without an FMU)",
     )
-    g.add_argument(
-        "--sample-time", type=float, metavar="S", help="cycle period (default: the FMU's step size)"
-    )
+    g.add_argument("--sample-time", type=float, metavar="S", help="cycle period (default: the FMU's step size)")
     g.add_argument("--tau-timeout-cycles", type=float, metavar="N", help="tau watchdog in cycles (default 3)")
     g.add_argument(
         "--trigger",
@@ -71,11 +67,13 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
         help="tau (default): a fresh tau frame starts the cycle, the clock is the deadline; "
         "fixed: cycles on the clock only",
     )
+    g.add_argument("--min-interval", type=float, metavar="FRAC", help="trigger tau: minimum cycle spacing (0.75)")
+    g.add_argument("--grace", type=float, metavar="FRAC", help="trigger tau: wait for tau past the period (0.25)")
     g.add_argument(
-        "--min-interval", type=float, metavar="FRAC", help="trigger tau: minimum cycle spacing (0.75)"
-    )
-    g.add_argument(
-        "--grace", type=float, metavar="FRAC", help="trigger tau: wait for tau past the period (0.25)"
+        "--rt-priority",
+        type=float,
+        metavar="N",
+        help="run under SCHED_FIFO at priority N (1..99; needs CAP_SYS_NICE), default 0: off",
     )
     g.add_argument(
         "--feedback-timeout-cycles",
@@ -83,9 +81,7 @@ def _add_config_args(p: argparse.ArgumentParser) -> None:
         metavar="N",
         help="a thruster without feedback this long counts as faulted (default 0: off)",
     )
-    g.add_argument(
-        "--log", dest="log_file", metavar="FILE", help="python-can traffic log (.asc, .blf, .log, .csv)"
-    )
+    g.add_argument("--log", dest="log_file", metavar="FILE", help="python-can traffic log (.asc, .blf, .log, .csv)")
 
 
 def _add_bus_args(p: argparse.ArgumentParser) -> None:
@@ -111,6 +107,7 @@ def _config(args: argparse.Namespace) -> GatewayConfig:
         trigger=args.trigger,
         min_interval=args.min_interval,
         grace=args.grace,
+        realtime_priority=args.rt_priority,
         feedback_timeout_cycles=args.feedback_timeout_cycles,
         log_file=args.log_file,
     )
@@ -221,9 +218,7 @@ def main(argv: list[str] | None = None) -> int:
         epilog=EPILOG,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    parser.add_argument(
-        "-v", "--verbose", action="count", default=0, help="more log output (-vv: every frame)"
-    )
+    parser.add_argument("-v", "--verbose", action="count", default=0, help="more log output (-vv: every frame)")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     p = sub.add_parser(
@@ -284,9 +279,9 @@ def main(argv: list[str] | None = None) -> int:
 
     args = parser.parse_args(argv)
     level = logging.DEBUG if args.verbose else logging.INFO
-    logging.basicConfig(
-        level=level, stream=sys.stderr, format="thrustalloc-gateway: %(levelname)s: %(message)s"
-    )
+    logging.basicConfig(level=level, stream=sys.stderr, format="thrustalloc-gateway: %(levelname)s: %(message)s")
+    # python-can logs every socket it opens at INFO; its warnings still show.
+    logging.getLogger("can").setLevel(logging.DEBUG if args.verbose > 1 else logging.WARNING)
     from .codec import DbcError
     from .config import ConfigError
     from .stepper import StepperError

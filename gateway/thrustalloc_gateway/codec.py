@@ -97,9 +97,7 @@ def _e2e_message(db: Database, name: str) -> E2EMessage:
     try:
         msg = db.get_message_by_name(name)
     except KeyError:
-        raise DbcError(
-            f"DBC has no message {name!r} (see thrustalloc_gateway.dbc for the protocol)"
-        ) from None
+        raise DbcError(f"DBC has no message {name!r} (see thrustalloc_gateway.dbc for the protocol)") from None
     if msg.length != 8 or msg.is_extended_frame or msg.is_fd:
         raise DbcError(f"DBC message {name}: must be a classic 8-byte frame with an 11-bit ID")
     crc = [s for s in msg.signals if s.name.endswith("_CRC")]
@@ -151,9 +149,7 @@ class Codec:
         self.source = source
         self.m = m
         if m > proto.MAX_THRUSTERS:
-            raise DbcError(
-                f"{source}: the protocol carries at most {proto.MAX_THRUSTERS} thrusters, vessel has {m}"
-            )
+            raise DbcError(f"{source}: the protocol carries at most {proto.MAX_THRUSTERS} thrusters, vessel has {m}")
         try:
             self.tau = _e2e_message(db, "TauCommand")
             self.status = _e2e_message(db, "GatewayStatus")
@@ -191,9 +187,7 @@ class Codec:
         return cls(db, m, source=str(path))
 
     # --- vessel consistency ----------------------------------------------------------------------------
-    def check_vessel(
-        self, u_min: list[float], u_max: list[float], a_min: list[float], a_max: list[float]
-    ) -> None:
+    def check_vessel(self, u_min: list[float], u_max: list[float], a_min: list[float], a_max: list[float]) -> None:
         """Raise DbcError unless every setpoint signal can carry its thruster's full range."""
         problems = []
         for i, sp in enumerate(self.setpoints):

@@ -34,6 +34,7 @@ class GatewayConfig:
     trigger: str = "tau"  # "tau": a fresh tau frame starts the cycle; "fixed": cycles on the clock only
     min_interval: float = 0.75  # trigger "tau": cycles at least this fraction of the period apart
     grace: float = 0.25  # trigger "tau": wait this fraction of a period past the nominal time for tau
+    realtime_priority: float = 0.0  # > 0: SCHED_FIFO at this priority (1..99), if the OS allows it
     feedback_timeout_cycles: float = 0.0  # > 0: a thruster silent this long counts as faulted
     log_file: Path | None = None  # python-can log (.asc/.blf/.log/.csv...) of all traffic
     source: str = "<defaults>"
@@ -58,6 +59,7 @@ _TABLES: dict[str, dict[str, str]] = {
         "trigger": "trigger",
         "min_interval": "min_interval",
         "grace": "grace",
+        "realtime_priority": "realtime_priority",
     },
     "feedback": {"timeout_cycles": "feedback_timeout_cycles"},
     "log": {"file": "log_file"},
@@ -108,9 +110,7 @@ def parse_config(data: dict[str, Any], source: str = "<memory>", base: Path | No
             if not isinstance(v, str) or not v:
                 raise ConfigError(f"{source}: {where}: must be a non-empty string, got {v!r}")
             # A vessel given as a relative file path is relative to the config file, a bare name is not.
-            kw[attr] = (
-                str(base / v) if attr == "vessel" and v.endswith(".toml") and not Path(v).is_absolute() else v
-            )
+            kw[attr] = str(base / v) if attr == "vessel" and v.endswith(".toml") and not Path(v).is_absolute() else v
     cfg = GatewayConfig(source=source, **kw)
     validate(cfg, source)
     return cfg
@@ -132,19 +132,16 @@ def validate(cfg: GatewayConfig, source: str) -> None:
     if not (finite(cfg.tau_timeout_cycles) and cfg.tau_timeout_cycles >= 1.0):
         raise err("timing.tau_timeout_cycles", f"must be >= 1, got {cfg.tau_timeout_cycles!r}")
     if not (finite(cfg.min_interval) and 0.1 <= cfg.min_interval <= 1.0):
-        raise err(
-            "timing.min_interval", f"must be in [0.1, 1] (fraction of a period), got {cfg.min_interval!r}"
-        )
+        raise err("timing.min_interval", f"must be in [0.1, 1] (fraction of a period), got {cfg.min_interval!r}")
     if not (finite(cfg.grace) and 0.0 <= cfg.grace <= 1.0):
         raise err("timing.grace", f"must be in [0, 1] (fraction of a period), got {cfg.grace!r}")
+    rt = cfg.realtime_priority
+    if not (finite(rt) and rt == int(rt) and 0 <= rt <= 99):
+        raise err("timing.realtime_priority", f"must be an integer in [0, 99] (0: off), got {rt!r}")
     if not (finite(cfg.feedback_timeout_cycles) and cfg.feedback_timeout_cycles >= 0.0):
-        raise err(
-            "feedback.timeout_cycles", f"must be >= 0 (0 disables), got {cfg.feedback_timeout_cycles!r}"
-        )
+        raise err("feedback.timeout_cycles", f"must be >= 0 (0 disables), got {cfg.feedback_timeout_cycles!r}")
     if cfg.log_file is not None and not cfg.log_file.suffix:
-        raise err(
-            "log.file", f"needs a suffix python-can knows (.asc, .blf, .log, .csv), got {str(cfg.log_file)!r}"
-        )
+        raise err("log.file", f"needs a suffix python-can knows (.asc, .blf, .log, .csv), got {str(cfg.log_file)!r}")
 
 
 def check_files(cfg: GatewayConfig) -> None:

@@ -13,8 +13,10 @@ the state the thrusters were really sent.
 
 from __future__ import annotations
 
+import gc
 import logging
 import math
+import os
 import time
 from collections import Counter
 from collections.abc import Callable
@@ -139,7 +141,8 @@ class Gateway:
         self.tx_counter: dict[int, int] = {}
         self.state = STATE_INIT
         self._pending_rx_wall: float | None = None  # receipt time of the newest tau not yet served
-        self._recovered = False
+        self._recovered = False  # report BUS_RECOVERED on the first running cycle after a recovery
+        self._reopened = False  # bus reopened, no frame sent yet
         self._stop = False
         self.last_latency_us = 0
         self.latencies: list[float] = []  # s, tau receipt -> last setpoint sent, per tau-served cycle
@@ -186,9 +189,7 @@ class Gateway:
         if not fresh and self.tau_watch.ever_fed and self.tau_watch.just_expired(now):
             # A stale stream must resynchronise its counter; the next frame is its new reference.
             self.codec.reset_counter(self.codec.tau.frame_id)
-            log.warning(
-                "tau older than %.3f s: safe state (zero thrust, azimuth held)", self.tau_watch.timeout
-            )
+            log.warning("tau older than %.3f s: safe state (zero thrust, azimuth held)", self.tau_watch.timeout)
         faults = self.faults.copy()
         if self.cfg.feedback_timeout_cycles > 0:
             for i, w in enumerate(self.fb_watch):
@@ -202,9 +203,7 @@ class Gateway:
         else:
             res = self.stepper.step(np.zeros(3), np.ones(self.m, dtype=bool))
             st.safe_cycles += 1
-            self.state = (
-                STATE_STOPPING if final else (STATE_SAFE_TIMEOUT if self.tau_watch.ever_fed else STATE_INIT)
-            )
+            self.state = STATE_STOPPING if final else (STATE_SAFE_TIMEOUT if self.tau_watch.ever_fed else STATE_INIT)
         u, alpha = self._last_line(res.u, res.alpha, active=fresh)
         bus = self.link.bus
         if bus is None:
@@ -226,7 +225,13 @@ class Gateway:
         self._send_status(res, now, scheduled)
         if ok and self.link.bus is not None:
             self.link.healthy()
-            if self._recovered and fresh:
+            if self._reopened:
+                # Counted once frames really go out: a socket can open on an interface that is still down.
+                self._reopened = False
+                self._recovered = True
+                st.bus_recoveries += 1
+                log.warning("bus %s is back (recovery %d)", describe(self.link.cfg), st.bus_recoveries)
+            elif self._recovered and fresh:
                 self._recovered = False
         # The cycle counts as late when its setpoints left more than one period after it was due.
         if self.clock() - scheduled > self.T:
@@ -258,9 +263,7 @@ class Gateway:
             # Zero thrust (stopped) is always allowed, even for a thruster whose u_min > 0.
             u_lo, u_hi = min(lim.u_lo[i], 0.0), max(lim.u_hi[i], 0.0)
             u[i] = _quantise_inside(min(max(ui, u_lo), u_hi), u_lo, u_hi, lim.u_res[i])
-            a[i] = _quantise_inside(
-                min(max(ai, lim.a_lo[i]), lim.a_hi[i]), lim.a_lo[i], lim.a_hi[i], lim.a_res[i]
-            )
+            a[i] = _quantise_inside(min(max(ai, lim.a_lo[i]), lim.a_hi[i]), lim.a_lo[i], lim.a_hi[i], lim.a_res[i])
         if clamped:
             self.stats.clamp_events += 1
             log.warning("last-line clamp: allocator output outside limits: u=%s alpha=%s", u_in, a_in)
@@ -284,11 +287,8 @@ class Gateway:
             {
                 "ClampEvents": st.clamp_events & 0xFF,
                 "BusRecoveries": st.bus_recoveries & 0xFF,
-                "Power": round(c.diag.saturate("Power", res.power if math.isfinite(res.power) else 0.0) / 100)
-                * 100,
-                "DetBBT": round(
-                    c.diag.saturate("DetBBT", res.det_bbt if math.isfinite(res.det_bbt) else 0.0)
-                ),
+                "Power": round(c.diag.saturate("Power", res.power if math.isfinite(res.power) else 0.0) / 100) * 100,
+                "DetBBT": round(c.diag.saturate("DetBBT", res.det_bbt if math.isfinite(res.det_bbt) else 0.0)),
             },
         )
         sl = [float(x) if math.isfinite(float(x)) else 0.0 for x in res.slack]
@@ -307,9 +307,7 @@ class Gateway:
             c.timing,
             {
                 "LatencyUs": min(self.last_latency_us, 65535),
-                "CycleUs": min(int((self.clock() - scheduled) * 1e6), 65535)
-                if self.clock() >= scheduled
-                else 0,
+                "CycleUs": min(int((self.clock() - scheduled) * 1e6), 65535) if self.clock() >= scheduled else 0,
                 "TauAgeMs": min(int(age * 1000), 65535) if math.isfinite(age) else 65535,
             },
         )
@@ -351,6 +349,7 @@ class Gateway:
         min_gap = self.cfg.min_interval * T
         start = self.clock()
         end = math.inf if duration is None else start + duration
+        self._realtime()
         self.link.ensure(start)
         log.info(
             "running: %s on %s, %.0f Hz, trigger %s, tau timeout %.3f s",
@@ -410,12 +409,23 @@ class Gateway:
         self.shutdown()
         return self.stats
 
+    def _realtime(self) -> None:
+        # Everything allocated so far (FMU, numpy, cantools) is long-lived: keep the collector off it, so
+        # its pauses stay short.
+        gc.collect()
+        gc.freeze()
+        prio = int(self.cfg.realtime_priority)
+        if prio > 0:
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio))
+                log.info("SCHED_FIFO priority %d", prio)
+            except (OSError, AttributeError) as exc:
+                log.warning("cannot set SCHED_FIFO priority %d (%s); running at normal priority", prio, exc)
+
     def _on_reconnect(self) -> None:
-        self.stats.bus_recoveries += 1
-        self._recovered = True
+        self._reopened = True
         for fid in self.codec.counters:
             self.codec.reset_counter(fid)
-        log.warning("bus %s is back (recovery %d)", describe(self.link.cfg), self.stats.bus_recoveries)
 
     def shutdown(self) -> None:
         """Leave the thrusters stopped: one final zero-thrust cycle with State STOPPING."""

@@ -53,9 +53,7 @@ class Peer:
 
     def send_feedback(self, i: int, fault: bool) -> None:
         fb = self.codec.feedback[i]
-        data = fb.encode(
-            {"Fault": 1 if fault else 0, "ThrustActual": 0.0, "AzimuthActual": 0.0}, self.fb_counter[i]
-        )
+        data = fb.encode({"Fault": 1 if fault else 0, "ThrustActual": 0.0, "AzimuthActual": 0.0}, self.fb_counter[i])
         self.fb_counter[i] = (self.fb_counter[i] + 1) & 0xF
         self.bus.send(can.Message(arbitration_id=fb.frame_id, data=data, is_extended_id=False))
 
@@ -93,9 +91,7 @@ class Peer:
             if msg is not None:
                 self.absorb(msg)
 
-    def wait_status(
-        self, timeout: float, pred: Callable[[dict[str, float]], bool] | None = None
-    ) -> dict[str, float]:
+    def wait_status(self, timeout: float, pred: Callable[[dict[str, float]], bool] | None = None) -> dict[str, float]:
         """Wait for the next GatewayStatus frame (for which pred(status) is true, if given)."""
         end = time.monotonic() + timeout
         while (left := end - time.monotonic()) > 0:

@@ -64,9 +64,7 @@ class LibraryStepper:
 
     def step(self, tau: Array, faults: NDArray[np.bool_]) -> StepResult:
         r = self.alloc.step(tau, faults, self.dt)
-        return StepResult(
-            r.u, r.alpha, int(r.status), int(r.iterations), float(r.power), float(r.det_bbt), r.slack
-        )
+        return StepResult(r.u, r.alpha, int(r.status), int(r.iterations), float(r.power), float(r.det_bbt), r.slack)
 
     def close(self) -> None:
         pass
@@ -109,9 +107,7 @@ class FmuStepper:
         self._fault = [vr(f"thruster[{i}].fault", "input") for i in idx]
         self._u = [vr(f"thruster[{i}].thrust", "output") for i in idx]
         self._alpha = [vr(f"thruster[{i}].azimuth", "output") for i in idx]
-        outputs = [
-            v for v in md.modelVariables if v.causality == "output" and not v.name.startswith("thruster[")
-        ]
+        outputs = [v for v in md.modelVariables if v.causality == "output" and not v.name.startswith("thruster[")]
 
         def find(pattern: str, type_: str) -> int | None:
             for v in outputs:
@@ -143,11 +139,7 @@ class FmuStepper:
 
         step = md.defaultExperiment.stepSize if md.defaultExperiment is not None else None
         self.dt = float(dt if dt is not None else (step if step else 0.1))
-        if (
-            step
-            and abs(float(step) - self.dt) > 1e-12
-            and not md.coSimulation.canHandleVariableCommunicationStepSize
-        ):
+        if step and abs(float(step) - self.dt) > 1e-12 and not md.coSimulation.canHandleVariableCommunicationStepSize:
             raise StepperError(f"{path}: the FMU steps at {step} s only, gateway asked for {self.dt} s")
 
         self._unzip = extract(str(path))

@@ -9,18 +9,14 @@ from dataclasses import dataclass
 from .codec import Codec, DbcError, _e2e_message
 
 # candump -L / log file:  (1700000000.123456) vcan0 123#DEADBEEF
-_LOG_RE = re.compile(
-    r"^\s*\((?P<ts>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]+)#(?P<data>[0-9A-Fa-f]*)\s*$"
-)
+_LOG_RE = re.compile(r"^\s*\((?P<ts>[\d.]+)\)\s+(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]+)#(?P<data>[0-9A-Fa-f]*)\s*$")
 # candump default, optionally with -t timestamps:  (0.000123)  vcan0  123   [8]  DE AD BE EF 00 00 00 00
 _DUMP_RE = re.compile(
     r"^\s*(?:\((?P<ts>[^)]*)\)\s+)?(?P<ch>\S+)\s+(?P<id>[0-9A-Fa-f]{3,8})\s+\[(?P<dlc>\d+)\]\s*(?P<data>(?:[0-9A-Fa-f]{2}\s*)*)$"
 )
 
 
-def encode_frames(
-    codec: Codec, message: str, assignments: list[str], counter: int = 0, count: int = 1
-) -> list[str]:
+def encode_frames(codec: Codec, message: str, assignments: list[str], counter: int = 0, count: int = 1) -> list[str]:
     """`cansend` arguments (ID#DATA) for `count` consecutive frames starting at alive counter `counter`."""
     e2e = _e2e_message(codec.db, message)
     values: dict[str, float] = {n: 0.0 for n in e2e.payload}

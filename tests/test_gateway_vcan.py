@@ -1,0 +1,267 @@
+"""End to end on virtual SocketCAN in a real Linux kernel: the gateway process on vcan0 running the FMU,
+this test playing the DP controller and the thrusters, plus can-utils' cansend/candump.
+
+    python tests/vcan_vm.py -- python -m pytest -m vcan tests/test_gateway_vcan.py
+
+One gateway process serves the whole module (the VM is slow to start Python); the tests run in file
+order and each leaves the gateway in the safe state for the next.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from thrustalloc.vessel import Vessel, load_vessel
+from thrustalloc_gateway.codec import Codec
+from thrustalloc_gateway.config import DEFAULT_DBC
+from thrustalloc_gateway.gateway import STATE_BUS_RECOVERED, STATE_RUNNING, STATE_SAFE_TIMEOUT, STATE_STOPPING
+from thrustalloc_gateway.peer import Peer, achieved_tau, quantisation_bound
+
+pytestmark = pytest.mark.vcan
+
+CHANNEL = "vcan0"
+HINT = "run it through `python tests/vcan_vm.py -- python -m pytest -m vcan`"
+IN_VM = os.environ.get("THRUSTALLOC_IN_VCAN_VM") == "1"
+# Scheduling slack: the VM runs under TCG software emulation, everything is ~20x slower.
+SLACK = 0.5 if IN_VM else 0.1
+
+
+def _vcan_up(channel: str) -> bool:
+    import socket
+
+    try:
+        flags = int((Path("/sys/class/net") / channel / "flags").read_text().strip(), 16)
+        with socket.socket(socket.AF_CAN, socket.SOCK_RAW, socket.CAN_RAW) as s:
+            s.bind((channel,))
+    except (OSError, ValueError, AttributeError):
+        return False
+    return bool(flags & 0x1)
+
+
+def _unavailable(msg: str) -> None:
+    if os.environ.get("CI", "").strip().lower() not in ("", "0", "false", "no"):
+        pytest.fail(f"{msg} (CI is set, so this is a failure; {HINT})", pytrace=False)
+    pytest.skip(f"{msg}; {HINT}")
+
+
+def _gateway_cmd() -> list[str]:
+    script = Path(sys.executable).with_name("thrustalloc-gateway")
+    return [str(script)] if script.exists() else [sys.executable, "-m", "thrustalloc_gateway.cli"]
+
+
+@dataclass
+class Gw:
+    proc: subprocess.Popen[bytes]
+    peer: Peer
+    vessel: Vessel
+    T: float
+    log_file: Path
+    stderr: Path
+    last_sent: float = 0.0
+
+    def drive(self, tau: tuple[float, float, float], cycles: int) -> None:
+        for _ in range(cycles):
+            self.peer.send_tau(*tau)
+            self.last_sent = time.monotonic()
+            self.peer.pump(self.T)
+
+    def to_safe(self) -> None:
+        self.peer.wait_status(3 * self.T + 2 + SLACK * 4, lambda s: s["State"] == STATE_SAFE_TIMEOUT)
+
+    def reopen_peer(self) -> None:
+        self.peer.bus.shutdown()
+        self.peer.bus = can.Bus(interface="socketcan", channel=CHANNEL)
+
+
+@pytest.fixture(scope="module")
+def gw(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gw]:
+    if not _vcan_up(CHANNEL):
+        _unavailable(f"{CHANNEL} is not available (no up vcan interface{' even in the VM' if IN_VM else ''})")
+    from thrustalloc.fmu_build import build_fmu
+
+    tmp = tmp_path_factory.mktemp("gw")
+    fmu = build_fmu(None, tmp).fmu
+    vessel = load_vessel()
+    log_file = tmp / "traffic.asc"
+    err = tmp / "gateway.stderr"
+    bus = can.Bus(interface="socketcan", channel=CHANNEL)
+    cmd = _gateway_cmd() + ["run", "--fmu", str(fmu), "-i", "socketcan", "-c", CHANNEL, "--log", str(log_file)]
+    with err.open("wb") as ef:
+        proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=ef)
+    g = Gw(proc, Peer(bus, Codec.load(DEFAULT_DBC, vessel.m)), vessel, vessel.sample_time, log_file, err)
+    try:
+        g.peer.wait_status(180.0)  # the first status frame: FMU loaded, bus open
+        yield g
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        g.peer.bus.shutdown()
+        print(err.read_text()[-3000:])
+
+
+def assert_tracks(g: Gw, tau: tuple[float, float, float]) -> None:
+    u, a = g.peer.thrusts_azimuths()
+    v = g.vessel
+    assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
+    assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
+    got = achieved_tau(u, a, v.x, v.y)
+    tol = quantisation_bound(g.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])  # + the allocator's own
+    assert np.all(np.abs(got - np.array(tau)) <= tol), (got, tau, tol)
+
+
+def test_setpoints_match_an_attainable_command(gw: Gw) -> None:
+    tau = (100000.0, 0.0, 100000.0)
+    gw.drive(tau, 12)
+    s = gw.peer.snap
+    assert s.status["State"] == STATE_RUNNING, s.status
+    assert s.status["RejectedFrames"] == 0 and s.bad_crc == 0
+    assert all(s.setpoints[i]["Active"] == 1 for i in range(4))
+    assert_tracks(gw, tau)
+
+
+def test_watchdog_trips_within_its_cycles_and_recovers(gw: Gw) -> None:
+    tau = (100000.0, 0.0, -50000.0)
+    gw.drive(tau, 6)
+    gw.to_safe()
+    tripped_after = time.monotonic() - gw.last_sent
+    assert 3 * gw.T <= tripped_after <= 3 * gw.T + 1.25 * gw.T + SLACK, tripped_after
+    u, az = gw.peer.thrusts_azimuths()
+    assert np.all(u == 0) and all(gw.peer.snap.setpoints[i]["Active"] == 0 for i in range(4))
+    gw.peer.pump(3 * gw.T)
+    assert np.array_equal(gw.peer.thrusts_azimuths()[1], az), "azimuth not held in the safe state"
+    gw.drive(tau, 2)
+    assert gw.peer.snap.status["State"] == STATE_RUNNING
+    gw.drive(tau, 8)
+    assert_tracks(gw, tau)
+    gw.to_safe()
+
+
+def test_fault_reconfigures(gw: Gw) -> None:
+    tau = (100000.0, 0.0, 0.0)
+    gw.drive(tau, 4)
+    gw.peer.send_feedback(0, True)
+    gw.drive(tau, 6)
+    u, _ = gw.peer.thrusts_azimuths()
+    assert u[0] == 0 and u[1:].sum() >= 90000
+    assert_tracks(gw, tau)
+    gw.peer.send_feedback(0, False)
+    gw.drive(tau, 6)
+    assert gw.peer.thrusts_azimuths()[0][0] > 0
+    assert_tracks(gw, tau)
+    gw.to_safe()
+
+
+def test_bad_frames_rejected_counted_and_not_acted_on(gw: Gw) -> None:
+    tau = (80000.0, 0.0, 40000.0)
+    gw.drive(tau, 6)
+    p = gw.peer
+    before = p.snap.status["RejectedFrames"]
+    evil = p.tau_frame(-300000.0, 0.0, 0.0, counter=p.tau_counter)  # astern, if it were acted on
+    crc = bytearray(evil.data)
+    crc[0] ^= 0x01
+    bad = [
+        can.Message(arbitration_id=0x100, data=bytes(evil.data)[:7], is_extended_id=False),
+        can.Message(arbitration_id=0x100, data=bytes(crc), is_extended_id=False),
+        p.tau_frame(-300000.0, 0.0, 0.0, counter=(p.tau_counter - 1) & 0xF),  # repeated counter
+        can.Message(arbitration_id=0x7A0, data=b"\x01", is_extended_id=False),  # unknown ID
+        can.Message(arbitration_id=0x100, data=bytes(evil.data), is_extended_id=True),  # wrong format
+    ]
+    for m in bad:
+        p.bus.send(m)
+        p.pump(0.01)
+    gw.drive(tau, 4)
+    assert p.snap.status["RejectedFrames"] - before == len(bad), p.snap.status
+    assert p.snap.status["State"] == STATE_RUNNING
+    assert_tracks(gw, tau)
+    gw.to_safe()
+
+
+def _can_utils() -> None:
+    if not (shutil.which("cansend") and shutil.which("candump")):
+        _unavailable("can-utils (cansend/candump) not installed: apt-get install can-utils")
+
+
+def test_cansend_candump_interop(gw: Gw) -> None:
+    """The README walk-through: encode tau for cansend, watch the setpoints with candump, decode."""
+    _can_utils()
+    # The stream timed out (previous test), so the first cansend frame is the counter's new reference.
+    frames = subprocess.run(
+        _gateway_cmd() + ["encode", "TauCommand", "X=100000", "N=100000", "--count", "16"],
+        check=True, capture_output=True, text=True, timeout=120,
+    ).stdout.split()
+    assert len(frames) == 16 and all(f.startswith("100#") for f in frames)
+    rejected = gw.peer.snap.status["RejectedFrames"]
+    dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=subprocess.PIPE, text=True)
+    try:
+        time.sleep(0.2)
+        for f in frames[:12]:
+            subprocess.run(["cansend", CHANNEL, f], check=True, timeout=10)
+            gw.peer.pump(gw.T)
+    finally:
+        time.sleep(0.2)
+        dump.send_signal(signal.SIGINT)
+        out, _ = dump.communicate(timeout=10)
+    s = gw.peer.snap
+    assert s.status["State"] == STATE_RUNNING and s.status["RejectedFrames"] == rejected
+    assert_tracks(gw, (100000.0, 0.0, 100000.0))
+    decoded = subprocess.run(
+        _gateway_cmd() + ["decode"], input=out, check=True, capture_output=True, text=True, timeout=120
+    ).stdout
+    lines = decoded.splitlines()
+    assert any("TauCommand counter=11 crc=ok X=100000 Y=0 N=100000" in ln for ln in lines), decoded[-2000:]
+    sp = [ln for ln in lines if "ThrusterSetpoint1 " in ln and "Active=1" in ln]
+    assert sp and all("crc=ok" in ln for ln in sp)
+    assert any("GatewayStatus" in ln and "State=1(RUNNING)" in ln for ln in lines)
+    gw.to_safe()
+
+
+def _ip(*args: str) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(["ip", "link", "set", CHANNEL, *args], capture_output=True, text=True, timeout=10)
+
+
+def test_interface_down_keeps_running_and_reconnects(gw: Gw) -> None:
+    if shutil.which("ip") is None or _ip("up").returncode != 0:
+        pytest.skip("cannot change the vcan interface (needs root and iproute2)")
+    tau = (60000.0, 0.0, 0.0)
+    gw.drive(tau, 3)
+    recoveries = gw.peer.snap.diag["BusRecoveries"]
+    assert _ip("down").returncode == 0
+    try:
+        time.sleep(1.0 + SLACK)
+        assert gw.proc.poll() is None, "gateway exited when the interface went down"
+    finally:
+        assert _ip("up").returncode == 0
+    gw.reopen_peer()
+    deadline = time.monotonic() + 10 + 10 * SLACK
+    while gw.peer.snap.diag.get("BusRecoveries", 0) <= recoveries and time.monotonic() < deadline:
+        gw.drive(tau, 1)
+    assert gw.peer.snap.diag["BusRecoveries"] > recoveries
+    gw.drive(tau, 4)
+    assert gw.peer.snap.status["State"] in (STATE_RUNNING, STATE_BUS_RECOVERED)
+    assert_tracks(gw, tau)
+    assert "bus" in gw.stderr.read_text()
+    gw.to_safe()
+
+
+def test_sigterm_stops_cleanly_with_zero_thrust_and_a_traffic_log(gw: Gw) -> None:
+    gw.drive((100000.0, 0.0, 0.0), 4)
+    gw.proc.send_signal(signal.SIGTERM)
+    gw.peer.wait_status(5 + SLACK * 10, lambda s: s["State"] == STATE_STOPPING)
+    gw.peer.pump(0.2)
+    assert np.all(gw.peer.thrusts_azimuths()[0] == 0)
+    assert gw.proc.wait(timeout=30) == 0
+    text = gw.log_file.read_text()
+    assert "Rx" in text and "Tx" in text and " 201 " in text.replace("201x", "201 ")
+    assert "stopped after" in gw.stderr.read_text()
