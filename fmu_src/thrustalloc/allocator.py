@@ -116,7 +116,7 @@ class Allocator:
         self._z = z
         self._tau = tau
         # Derived from alpha alone, so restoring a state restores it bit for bit.
-        self._lin = Linearisation.at(self.vessel, z[self._m :])
+        self._lin = Linearisation.at(self._sqp.columns, z[self._m :])
 
     @property
     def state(self) -> AllocatorState:
@@ -193,7 +193,7 @@ class Allocator:
         solver_status = "not_run"
         for it in range(self.sqp_iterations):
             if it > 0:
-                lin = Linearisation.at(v, z_k[m:])
+                lin = Linearisation.at(self._sqp.columns, z_k[m:])
             res = self._sqp(t, lin, z_k, alpha_prev, bounds)
             iterations += res.qp.iterations
             solver_status = res.qp.status
@@ -206,7 +206,7 @@ class Allocator:
                 break
 
         u, alpha = z_k[:m], z_k[m:]
-        lin = Linearisation.at(v, alpha)
+        lin = Linearisation.at(self._sqp.columns, alpha)
         achieved = lin.b @ u
         slack = t - achieved
         sx, sy, sn = slack.tolist()

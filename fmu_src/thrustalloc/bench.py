@@ -17,7 +17,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from .allocator import Allocator
+from .allocator import Allocator, Status
 from .baselines import NonlinearProgram, PseudoInverse, criterion, ring_vessel
 from .qp import BACKENDS, QPProblem
 from .scenario import load_scenario
@@ -61,6 +61,7 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
     times: list[float] = []
     sol_err = 0.0  # max |x - x_ref| over the scaled QP, mapped back to degrees for the azimuth part
     rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
+    fallbacks = 0  # samples where the solver failed and the allocator held its previous command
     m = vessel.m
     for k, tk in enumerate(tau):
         if k % accuracy_every == 0 and k > 0:
@@ -77,10 +78,12 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
             over = np.maximum((x - p.ub)[m : 2 * m], (p.lb - x)[m : 2 * m]) * s[m : 2 * m]
             rate_violation_deg = max(rate_violation_deg, float(np.degrees(over.max())))
         t0 = time.perf_counter()
-        alloc.step(tk)
+        r = alloc.step(tk)
         times.append(time.perf_counter() - t0)
+        fallbacks += bool(r.status & Status.SOLVER_FALLBACK)
     return {
         **_stats(times[len(times) // 10 :]),
+        "solver_failures_percent": 100.0 * fallbacks / len(tau),
         "azimuth_error_vs_reference_deg": sol_err,
         "raw_rate_bound_violation_deg": max(rate_violation_deg, 0.0),
     }
@@ -143,13 +146,15 @@ def table(res: dict[str, Any]) -> str:
         "One allocation sample (linearise + build + solve + recover), wall time; accuracy of the raw QP",
         "solution against an independent high-accuracy solve (SLSQP, ftol 1e-15) of the same QP.",
         "",
-        "| m | backend | median [us] | p99 [us] | azimuth error vs reference [deg] | raw rate-bound violation [deg] |",
-        "|---|---|---|---|---|---|",
+        "| m | backend | median [us] | p99 [us] | azimuth error vs reference [deg] | raw rate-bound violation [deg] "
+        "| solver failures (held) |",
+        "|---|---|---|---|---|---|---|",
     ]
     for m, per in res["allocation"].items():
         for b, r in per.items():
             lines.append(f"| {m} | {b} | {r['median_us']:.1f} | {r['p99_us']:.1f} | "
-                         f"{r['azimuth_error_vs_reference_deg']:.2e} | {r['raw_rate_bound_violation_deg']:.2e} |")
+                         f"{r['azimuth_error_vs_reference_deg']:.2e} | {r['raw_rate_bound_violation_deg']:.2e} | "
+                         f"{r['solver_failures_percent']:.1f} % |")
     lines += [
         "",
         "Baselines on the same commands (default backend for SQP):",

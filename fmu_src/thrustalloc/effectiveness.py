@@ -30,13 +30,23 @@ def force_jacobian(alpha: Array, u: Array, x: Array, y: Array) -> Array:
 
 
 def columns(alpha: Array, x: Array, y: Array) -> tuple[Array, Array]:
-    """B(alpha) and dB/d(alpha) together, sharing one sin/cos (the hot path's version of the two above)."""
-    c, s = np.cos(alpha), np.sin(alpha)
-    b = np.empty((3, alpha.size))
-    db = np.empty((3, alpha.size))
-    b[0], b[1], b[2] = c, s, x * s - y * c
-    db[0], db[1], db[2] = -s, c, y * s + x * c
-    return b, db
+    """B(alpha) and dB/d(alpha) together (see Columns for the hot path's version)."""
+    return Columns(x, y)(alpha)
+
+
+class Columns:
+    """B(alpha) and dB/d(alpha) for one layout in five vector operations: stacked, each row of either is
+    p0 cos(alpha) + p1 sin(alpha) with per-thruster coefficients fixed by the layout (exact zeros stay
+    exact, so singular configurations give det = 0 exactly)."""
+
+    def __init__(self, x: Array, y: Array) -> None:
+        one, zero = np.ones_like(x), np.zeros_like(x)
+        self._p0 = np.array([one, zero, -y, zero, one, x])
+        self._p1 = np.array([zero, one, x, -one, zero, y])
+
+    def __call__(self, alpha: Array) -> tuple[Array, Array]:
+        stacked = self._p0 * np.cos(alpha) + self._p1 * np.sin(alpha)
+        return stacked[:3], stacked[3:]
 
 
 def manipulability(alpha: Array, x: Array, y: Array) -> tuple[float, Array]:

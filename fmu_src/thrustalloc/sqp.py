@@ -20,7 +20,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from .cost import PowerModel, singularity_gradient
-from .effectiveness import columns, manipulability, manipulability_hessian, manipulability_of
+from .effectiveness import Columns, manipulability, manipulability_hessian, manipulability_of
 from .qp import QPBackend, QPProblem, QPSolution
 from .vessel import Vessel, Weights
 
@@ -71,8 +71,8 @@ class Linearisation:
     trace: float  # tr(B B^T); det <= (trace/3)^3 gives det its natural scale
 
     @classmethod
-    def at(cls, vessel: Vessel, alpha: Array) -> Linearisation:
-        b, db = columns(alpha, vessel.x, vessel.y)
+    def at(cls, columns: Columns, alpha: Array) -> Linearisation:
+        b, db = columns(alpha)
         det, grad, trace = manipulability_of(b, db)
         return cls(alpha, b, db, det, grad, trace)
 
@@ -145,6 +145,7 @@ class SqpStep:
     def __init__(self, vessel: Vessel, weights: Weights, backend: QPBackend) -> None:
         self.vessel = vessel
         self.backend = backend
+        self.columns = Columns(vessel.x, vessel.y)
         m = vessel.m
         n = 2 * m + 3
         ones = np.ones(n)
