@@ -15,6 +15,7 @@ import numpy as np
 import pytest
 from conftest import paper_dict, to_toml
 from fmpy.validation import validate_fmu
+
 from thrustalloc import Vessel, load_vessel
 from thrustalloc.fmu_build import OSP_NS, add_arguments, build_fmu
 from thrustalloc.vessel import MODELS_DIR

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 from numpy.typing import NDArray
+
 from thrustalloc import Status, Vessel, load_vessel
 from thrustalloc.fmu_build import build_fmu
 from thrustalloc.harness import FmuInstance, library_allocator, run_fmu, run_library, step_sizes
@@ -52,7 +53,7 @@ def assert_same(a: dict[str, Array], b: dict[str, Array], tol: float = 1e-12) ->
 
 
 def grid(n: int, vessel: Vessel) -> Array:
-    return np.arange(n) * vessel.sample_time
+    return np.asarray(np.arange(n) * vessel.sample_time, dtype=np.float64)
 
 
 # --- FMU equals library ---------------------------------------------------------------------------------
@@ -154,7 +155,7 @@ def test_unattainable_command_saturates_within_limits(fmu_path: Path, vessel: Ve
     cmd = np.array([2.0 * vessel.u_max.sum(), 0.0, 0.0])  # twice what the thrusters can give in surge
     out = run_fmu(fmu_path, t, np.tile(cmd, (n, 1)))
     assert_within_limits(out, vessel, t)
-    assert np.all(out["status"][10:] & Status.SATURATED)
+    assert np.all(out["status"][10:].astype(np.int64) & int(Status.SATURATED))
     np.testing.assert_allclose(out["slack"][-1], cmd - out["tau"][-1], rtol=1e-9, atol=1e-6)
     assert out["tau"][-1, 0] > 0.9 * vessel.u_max.sum()  # close to everything available, not less
 
