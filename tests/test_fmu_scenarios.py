@@ -354,3 +354,8 @@ def test_fixed_parameters_cannot_change_after_initialization(fmu_path: Path, ves
         assert any(s == 3 and "cannot be set" in msg for s, _c, msg in inst.logs)
         inst.step([2e5, 0, 0])
         assert inst.outputs()["u"][0] > 1.0
+
+
+def test_invalid_fixed_parameters_fail_initialization_with_the_reason(fmu_path: Path) -> None:
+    with pytest.raises(RuntimeError, match=r"thruster\[1\]\.thrustMin must be <= thrustMax"):
+        FmuInstance(fmu_path, "badfixed", params={"thruster[1].thrustMin": 2e5})

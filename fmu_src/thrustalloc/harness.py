@@ -203,7 +203,12 @@ class FmuInstance:
                 _LOGS.pop(instance_name, None)
         self._prepare()
         self.time = start_time
-        self._initialise(params, start_time)
+        try:
+            self._initialise(params, start_time)
+        except Exception as exc:
+            self.fmu.fmi2FreeInstance(self.fmu.component)
+            _LOGS.pop(instance_name, None)
+            raise RuntimeError(f"initializing {self.path.name} failed: {self.logs}") from exc
 
     def _prepare(self) -> None:
         m, vr = self.m, self.vr
