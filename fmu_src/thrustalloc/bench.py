@@ -19,7 +19,7 @@ from scipy.optimize import minimize
 
 from .allocator import Allocator, Status
 from .baselines import NonlinearProgram, PseudoInverse, criterion, ring_vessel
-from .qp import BACKENDS, QPProblem
+from .qp import BACKENDS, QPBackend, QPProblem, QPSolution
 from .scenario import load_scenario
 from .vessel import Vessel, load_vessel
 
@@ -56,31 +56,45 @@ def _stats(samples: list[float]) -> dict[str, float]:
     return {"median_us": float(np.median(a)), "p99_us": float(np.percentile(a, 99)), "n": len(samples)}
 
 
+class _Recording:
+    """Wraps a backend to keep a copy of the last QP and its solution (the one the step really used)."""
+
+    def __init__(self, inner: QPBackend) -> None:
+        self.inner, self.name = inner, inner.name
+        self.record = False
+        self.last: tuple[QPProblem, QPSolution] | None = None
+
+    def solve(self, p: QPProblem) -> QPSolution:
+        sol = self.inner.solve(p)
+        if self.record:
+            copy = QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy())
+            self.last = (copy, sol)
+        return sol
+
+
 def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int = 20) -> dict[str, Any]:
     alloc = Allocator(vessel, backend=backend)
+    recorder = _Recording(alloc.backend)
+    alloc._sqp.backend = recorder  # noqa: SLF001 - the benchmark looks inside on purpose
     times: list[float] = []
-    sol_err = 0.0  # max |x - x_ref| over the scaled QP, mapped back to degrees for the azimuth part
+    sol_err = 0.0  # max |dalpha - dalpha_ref| [deg] on samples the solver reported solved
     rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
     fallbacks = 0  # samples where the solver failed and the allocator held its previous command
     m = vessel.m
     for k, tk in enumerate(tau):
-        if k % accuracy_every == 0 and k > 0:
-            # Rebuild the QP this sample will solve, solve it with the backend and the reference.
-            sqp = alloc._sqp  # noqa: SLF001 - the benchmark looks inside on purpose
-            bounds = alloc.sample_bounds(None, vessel.sample_time)
-            p = sqp.build(tk, alloc._lin, alloc._z, alloc._z[m:], bounds)  # noqa: SLF001
-            p = QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy())
-            s = sqp.scaling.copy()
-            x = alloc.backend.solve(p).x
-            ref = reference_solution(p)
-            dalpha, dalpha_ref = (x * s)[m : 2 * m], (ref * s)[m : 2 * m]
-            sol_err = max(sol_err, float(np.degrees(np.abs(dalpha - dalpha_ref)).max()))
-            over = np.maximum((x - p.ub)[m : 2 * m], (p.lb - x)[m : 2 * m]) * s[m : 2 * m]
-            rate_violation_deg = max(rate_violation_deg, float(np.degrees(over.max())))
+        recorder.record = k % accuracy_every == 0 and k > 0
         t0 = time.perf_counter()
         r = alloc.step(tk)
         times.append(time.perf_counter() - t0)
         fallbacks += bool(r.status & Status.SOLVER_FALLBACK)
+        if recorder.record and recorder.last is not None and recorder.last[1].ok:
+            p, sol = recorder.last
+            s = alloc._sqp.scaling[: 2 * m + 3]  # noqa: SLF001 - unchanged since the solve
+            ref = reference_solution(p)
+            dalpha, dalpha_ref = (sol.x * s)[m : 2 * m], (ref * s)[m : 2 * m]
+            sol_err = max(sol_err, float(np.degrees(np.abs(dalpha - dalpha_ref)).max()))
+            over = np.maximum((sol.x - p.ub)[m : 2 * m], (p.lb - sol.x)[m : 2 * m]) * s[m : 2 * m]
+            rate_violation_deg = max(rate_violation_deg, float(np.degrees(over.max())))
     return {
         **_stats(times[len(times) // 10 :]),
         "solver_failures_percent": 100.0 * fallbacks / len(tau),
@@ -90,34 +104,46 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
 
 
 def bench_baselines(vessel: Vessel, tau: Array, n_nlp: int) -> dict[str, Any]:
-    """Pseudo-inverse and NLP per sample, with the SQP allocator (default backend) on the same commands."""
-    alloc = Allocator(vessel)
+    """Pseudo-inverse and NLP per sample beside the SQP allocator (default backend, 1 and 2 iterations).
+
+    Costs are J of eq. (3) per sample, compared as the median of per-sample ratios after the start-up
+    transient: SLSQP now and then stops far from the optimum, and one such sample would dominate a sum.
+    """
+    sqp = {it: Allocator(vessel, sqp_iterations=it) for it in (1, 2)}
     nlp = NonlinearProgram(vessel)
     pinv = PseudoInverse(vessel)
-    t_sqp, t_nlp, t_pinv = [], [], []
-    j_sqp, j_nlp = 0.0, 0.0
+    t_sqp: dict[int, list[float]] = {1: [], 2: []}
+    t_nlp, t_pinv = [], []
+    j_sqp: dict[int, list[float]] = {1: [], 2: []}
+    j_nlp: list[float] = []
     pinv_violations = 0
-    for tk in tau[:n_nlp]:
-        prev = alloc._z[vessel.m :].copy()  # noqa: SLF001
-        t0 = time.perf_counter()
-        r = alloc.step(tk)
-        t_sqp.append(time.perf_counter() - t0)
-        j_sqp += criterion(vessel, alloc.weights, tk, r.alpha, r.u, prev)
+    for k, tk in enumerate(tau[:n_nlp]):
+        counted = k >= n_nlp // 10  # costs after the start-up transient
+        for it, alloc in sqp.items():
+            prev = alloc._z[vessel.m :].copy()  # noqa: SLF001
+            t0 = time.perf_counter()
+            r = alloc.step(tk)
+            t_sqp[it].append(time.perf_counter() - t0)
+            if counted:
+                j_sqp[it].append(criterion(vessel, alloc.weights, tk, r.alpha, r.u, prev))
         prev_nlp = nlp.alpha.copy()
         t0 = time.perf_counter()
         u, a = nlp(tk)
         t_nlp.append(time.perf_counter() - t0)
-        j_nlp += criterion(vessel, nlp.weights, tk, a, u, prev_nlp)
+        if counted:
+            j_nlp.append(criterion(vessel, nlp.weights, tk, a, u, prev_nlp))
         t0 = time.perf_counter()
         up, ap = pinv(tk)
         t_pinv.append(time.perf_counter() - t0)
         pinv_violations += int(np.any(up > vessel.u_max) or np.any(ap < vessel.alpha_min - 1e-9)
                                or np.any(ap > vessel.alpha_max + 1e-9))
-    sqp_med = float(np.median(t_sqp))
+    sqp_med = float(np.median(t_sqp[1]))
+    jn = np.asarray(j_nlp)
     return {
-        "sqp": _stats(t_sqp),
-        "nlp_slsqp": {**_stats(t_nlp), "time_ratio_vs_sqp": float(np.median(t_nlp)) / sqp_med,
-                      "cost_ratio_sqp_over_nlp": j_sqp / j_nlp},
+        "sqp": {**_stats(t_sqp[1]), "cost_ratio_sqp_over_nlp": float(np.median(np.asarray(j_sqp[1]) / jn))},
+        "sqp_2_iterations": {**_stats(t_sqp[2]),
+                             "cost_ratio_sqp_over_nlp": float(np.median(np.asarray(j_sqp[2]) / jn))},
+        "nlp_slsqp": {**_stats(t_nlp), "time_ratio_vs_sqp": float(np.median(t_nlp)) / sqp_med},
         "pseudo_inverse": {**_stats(t_pinv), "time_ratio_vs_sqp": float(np.median(t_pinv)) / sqp_med,
                            "samples_violating_limits_percent": 100.0 * pinv_violations / n_nlp},
     }
@@ -159,14 +185,15 @@ def table(res: dict[str, Any]) -> str:
         "",
         "Baselines on the same commands (default backend for SQP):",
         "",
-        "| m | SQP median [us] | NLP (SLSQP) median [us] | NLP/SQP time | SQP/NLP cost J | "
-        "pseudo-inverse median [us] | pinv samples violating limits |",
-        "|---|---|---|---|---|---|---|",
+        "| m | SQP median [us] | J ratio SQP/NLP | SQP 2 iterations median [us] | J ratio | NLP (SLSQP) median [us] "
+        "| NLP/SQP time | pseudo-inverse median [us] | pinv samples violating limits |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for m, r in res["baselines"].items():
         lines.append(
-            f"| {m} | {r['sqp']['median_us']:.1f} | {r['nlp_slsqp']['median_us']:.0f} | "
-            f"{r['nlp_slsqp']['time_ratio_vs_sqp']:.0f}x | {r['nlp_slsqp']['cost_ratio_sqp_over_nlp']:.4f} | "
+            f"| {m} | {r['sqp']['median_us']:.1f} | {r['sqp']['cost_ratio_sqp_over_nlp']:.3f} | "
+            f"{r['sqp_2_iterations']['median_us']:.1f} | {r['sqp_2_iterations']['cost_ratio_sqp_over_nlp']:.3f} | "
+            f"{r['nlp_slsqp']['median_us']:.0f} | {r['nlp_slsqp']['time_ratio_vs_sqp']:.0f}x | "
             f"{r['pseudo_inverse']['median_us']:.1f} | "
             f"{r['pseudo_inverse']['samples_violating_limits_percent']:.0f} % |"
         )
