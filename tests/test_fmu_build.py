@@ -189,3 +189,32 @@ def test_other_layout_with_a_fixed_thruster(tmp_path: Path) -> None:
     for key in a:
         np.testing.assert_allclose(a[key], b[key], rtol=1e-12, atol=1e-12)
     assert np.all(a["alpha"][:, 2] == np.radians(90.0))
+
+
+def test_osp_file_also_ships_inside_the_fmu(fmu_path: Path) -> None:
+    osp_name = f"{fmu_path.stem}_OspModelDescription.xml"
+    with zipfile.ZipFile(fmu_path) as zf:
+        inside = zf.read(f"extra/com.opensimulationplatform/{osp_name}")
+    assert inside == (fmu_path.parent / osp_name).read_bytes()
+
+
+def test_pythonfmus_own_builder_accepts_the_adapter(tmp_path: Path, vessel: Vessel) -> None:
+    """The slave generates the same complete modelDescription when pythonfmu's builder asks for it."""
+    import shutil
+
+    from pythonfmu import FmuBuilder
+
+    from thrustalloc.fmu_build import ENTRY_MODULE, ENTRY_SOURCE
+    from thrustalloc.harness import run_fmu, run_library
+    from thrustalloc.vessel import vessel_path
+
+    script = tmp_path / f"{ENTRY_MODULE}.py"
+    script.write_bytes(ENTRY_SOURCE)
+    shutil.copy(vessel_path(None), tmp_path / "vessel.toml")
+    fmu = FmuBuilder.build_FMU(script, dest=tmp_path / "out", project_files=[tmp_path / "vessel.toml"])
+    assert validate_fmu(str(fmu)) == []
+    t = np.arange(50) * vessel.sample_time
+    tau = np.tile([3e4, 0.0, 1e5], (50, 1))
+    a, b = run_fmu(fmu, t, tau), run_library(vessel, t, tau)
+    for key in a:
+        np.testing.assert_array_equal(a[key], b[key])

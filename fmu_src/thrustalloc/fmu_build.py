@@ -260,13 +260,20 @@ def fmu_contents(vessel_file: str | Path | None = None) -> tuple[Vessel, dict[st
     for platform, suffix in (("linux64", ".so"), ("win64", ".dll"), ("darwin64", ".dylib")):
         for lib in sorted((binaries / platform).glob(f"*{suffix}")):
             files[f"binaries/{platform}/{name}{suffix}"] = lib.read_bytes()
+    # Inside the FMU too (FMI 2.0.4 `extra/`, reverse domain name); libcosim reads the copy next to it.
+    files[f"extra/com.opensimulationplatform/{osp_file_name(vessel)}"] = osp_model_description(vessel)
     h = hashlib.sha256()
     h.update(model_description(vessel))
     for arc in sorted(files):
         h.update(arc.encode() + b"\0" + hashlib.sha256(files[arc]).digest())
-    guid = "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"thrustalloc-fmu:{h.hexdigest()}")) + "}"
+    guid = content_guid(h.digest())
     files["modelDescription.xml"] = model_description(vessel, guid)
     return vessel, files, guid
+
+
+def content_guid(digest: bytes) -> str:
+    """A name-based (version 5) UUID of a content hash: no randomness, changes with any input."""
+    return "{" + str(uuid.uuid5(uuid.NAMESPACE_URL, f"thrustalloc-fmu:{digest.hex()}")) + "}"
 
 
 def _zip_bytes(files: dict[str, bytes]) -> bytes:

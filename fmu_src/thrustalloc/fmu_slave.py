@@ -216,10 +216,14 @@ class ThrustAllocatorSlave(Fmi2Slave):
         )
 
     def to_xml(self, model_options: dict[str, str] | None = None) -> Any:
-        """pythonfmu's builder calls this: the complete modelDescription (units, ModelStructure)."""
-        from .fmu_build import model_description_element
+        """pythonfmu's builder calls this: the complete modelDescription (units, ModelStructure), with a
+        GUID from the description's content (`thrustalloc build-fmu` also hashes the archive's files)."""
+        import hashlib
 
-        return model_description_element(self.file_vessel)
+        from .fmu_build import content_guid, model_description, model_description_element
+
+        digest = hashlib.sha256(model_description(self.file_vessel)).digest()
+        return model_description_element(self.file_vessel, content_guid(digest))
 
     # Fast paths: the C++ wrapper calls these with lists; pythonfmu's own versions look each vr up in a dict.
     def get_real(self, vrs: Sequence[int]) -> list[float]:
