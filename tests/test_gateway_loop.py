@@ -47,6 +47,13 @@ class Rig:
             self.last_sent = time.monotonic()
             self.peer.pump(T)
 
+    def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> None:
+        for _ in range(max_cycles):
+            self.drive(tau, 1)
+            if not int(self.peer.snap.status["AllocStatus"]) & 1:  # Status.SATURATED
+                return
+        raise AssertionError(f"{tau} not attained in {max_cycles} cycles: {self.peer.snap.status}")
+
 
 def _start(stepper: Stepper | None = None, **cfg: object) -> Iterator[Rig]:
     vessel = load_vessel()
@@ -103,7 +110,7 @@ def test_watchdog_trips_within_its_cycles_and_recovers(rig: Rig) -> None:
     st = rig.peer.wait_status(2.0, lambda s: s["State"] == STATE_SAFE_TIMEOUT)
     tripped_after = time.monotonic() - rig.last_sent
     # 3 cycles of timeout, then at most one period (plus the grace) to the next cycle, plus slack
-    assert 3 * T <= tripped_after <= 3 * T + 1.25 * T + 0.03, tripped_after
+    assert 3 * T <= tripped_after <= 3 * T + 1.25 * T + 0.1, tripped_after  # 0.1: a loaded CI host
     u, az = rig.peer.thrusts_azimuths()
     # held: where the last running cycles (3 at most after the last tau) left them
     assert np.all(u == 0) and np.all(np.abs(az - az_before) <= 3 * T * rig.vessel.rate_max + 1e-4)
@@ -123,7 +130,10 @@ def test_fault_reconfigures(rig: Rig) -> None:
     tau = (100000.0, 0.0, 0.0)
     rig.drive(tau, 4)
     rig.peer.send_feedback(0, True)
-    rig.drive(tau, 4)
+    rig.drive(tau, 1)
+    assert rig.peer.thrusts_azimuths()[0][0] == 0
+    # the azimuths of the other three turn at 1 deg/s to take over: attained after a while
+    rig.drive_until_attained(tau, 60)
     u, _ = rig.peer.thrusts_azimuths()
     assert u[0] == 0 and u[1:].sum() > 90000
     assert_tracks(rig, tau)

@@ -10,6 +10,7 @@ order and each leaves the gateway in the safe state for the next.
 from __future__ import annotations
 
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -22,6 +23,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+
 from thrustalloc.vessel import Vessel, load_vessel
 from thrustalloc_gateway.codec import Codec
 from thrustalloc_gateway.config import DEFAULT_DBC
@@ -76,6 +78,16 @@ class Gw:
             self.last_sent = time.monotonic()
             self.peer.pump(self.T)
 
+    def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> int:
+        """Drive until the allocator reports the command attained (azimuths move at 1 deg/s, so after a
+        reconfiguration that takes a while); every cycle's setpoints must be consistent on the way."""
+        for k in range(max_cycles):
+            self.drive(tau, 1)
+            assert_tracks(self, tau, attainable=False)
+            if _attained(self):
+                return k + 1
+        raise AssertionError(f"tau {tau} not attained within {max_cycles} cycles: {self.peer.snap.status}")
+
     def to_safe(self) -> None:
         self.peer.wait_status(3 * self.T + 2 + SLACK * 4, lambda s: s["State"] == STATE_SAFE_TIMEOUT)
 
@@ -111,19 +123,41 @@ def gw(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gw]:
         print(err.read_text()[-3000:])
 
 
-def assert_tracks(g: Gw, tau: tuple[float, float, float]) -> None:
+SATURATED = 1  # thrustalloc.allocator.Status.SATURATED: the command is not attained
+
+
+def assert_tracks(g: Gw, tau: tuple[float, float, float], attainable: bool = True) -> None:
+    """The setpoints, decoded, produce B(alpha) u = tau - slack (slack as the gateway reports it), within
+    the DBC's quantisation; when the command is attainable, = tau itself."""
+    s = g.peer.snap
     u, a = g.peer.thrusts_azimuths()
     v = g.vessel
     assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
     assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
     got = achieved_tau(u, a, v.x, v.y)
     tol = quantisation_bound(g.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])  # + the allocator's own
-    assert np.all(np.abs(got - np.array(tau)) <= tol), (got, tau, tol)
+    slack = np.array([s.slack["SlackX"], s.slack["SlackY"], s.slack["SlackN"]])
+    slack_res = np.array([g.peer.codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")])
+    assert np.all(np.abs(got + slack - np.array(tau)) <= tol + slack_res / 2), (got, slack, tau, tol)
+    if attainable:
+        assert not int(s.status["AllocStatus"]) & SATURATED, s.status
+        assert np.all(np.abs(got - np.array(tau)) <= tol + slack_res / 2), (got, tau, tol)
+
+
+def _attained(g: Gw) -> bool:
+    """The reported slack is within one bit on every axis (the allocator's own "not saturated" allows
+    1e-3 of the vessel's force range, 400 N here, which is coarser than the DBC)."""
+    s = g.peer.snap
+    codec = g.peer.codec
+    return not int(s.status["AllocStatus"]) & SATURATED and all(
+        abs(s.slack[n]) <= codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")
+    )
 
 
 def test_setpoints_match_an_attainable_command(gw: Gw) -> None:
     tau = (100000.0, 0.0, 100000.0)
     gw.drive(tau, 12)
+    assert _attained(gw)
     s = gw.peer.snap
     assert s.status["State"] == STATE_RUNNING, s.status
     assert s.status["RejectedFrames"] == 0 and s.bad_crc == 0
@@ -152,13 +186,16 @@ def test_fault_reconfigures(gw: Gw) -> None:
     tau = (100000.0, 0.0, 0.0)
     gw.drive(tau, 4)
     gw.peer.send_feedback(0, True)
-    gw.drive(tau, 6)
+    gw.drive(tau, 1)
+    assert gw.peer.thrusts_azimuths()[0][0] == 0  # at once
+    gw.drive_until_attained(tau, 40)
     u, _ = gw.peer.thrusts_azimuths()
     assert u[0] == 0 and u[1:].sum() >= 90000
     assert_tracks(gw, tau)
     gw.peer.send_feedback(0, False)
-    gw.drive(tau, 6)
+    gw.drive(tau, 3)
     assert gw.peer.thrusts_azimuths()[0][0] > 0
+    gw.drive_until_attained(tau, 40)
     assert_tracks(gw, tau)
     gw.to_safe()
 
@@ -199,23 +236,28 @@ def test_cansend_candump_interop(gw: Gw) -> None:
     # The stream timed out (previous test), so the first cansend frame is the counter's new reference.
     frames = subprocess.run(
         _gateway_cmd() + ["encode", "TauCommand", "X=100000", "N=100000", "--count", "16"],
-        check=True, capture_output=True, text=True, timeout=120,
+        check=True,
+        capture_output=True,
+        text=True,
+        timeout=120,
     ).stdout.split()
     assert len(frames) == 16 and all(f.startswith("100#") for f in frames)
     rejected = gw.peer.snap.status["RejectedFrames"]
     dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=subprocess.PIPE, text=True)
+    states = []
     try:
         time.sleep(0.2)
         for f in frames[:12]:
             subprocess.run(["cansend", CHANNEL, f], check=True, timeout=10)
             gw.peer.pump(gw.T)
+            states.append(gw.peer.snap.status["State"])
+        s = gw.peer.snap
+        assert s.status["State"] == STATE_RUNNING and s.status["RejectedFrames"] == rejected, (states, s.status)
+        assert_tracks(gw, (100000.0, 0.0, 100000.0))
     finally:
         time.sleep(0.2)
         dump.send_signal(signal.SIGINT)
         out, _ = dump.communicate(timeout=10)
-    s = gw.peer.snap
-    assert s.status["State"] == STATE_RUNNING and s.status["RejectedFrames"] == rejected
-    assert_tracks(gw, (100000.0, 0.0, 100000.0))
     decoded = subprocess.run(
         _gateway_cmd() + ["decode"], input=out, check=True, capture_output=True, text=True, timeout=120
     ).stdout
@@ -263,5 +305,8 @@ def test_sigterm_stops_cleanly_with_zero_thrust_and_a_traffic_log(gw: Gw) -> Non
     assert np.all(gw.peer.thrusts_azimuths()[0] == 0)
     assert gw.proc.wait(timeout=30) == 0
     text = gw.log_file.read_text()
-    assert "Rx" in text and "Tx" in text and " 201 " in text.replace("201x", "201 ")
-    assert "stopped after" in gw.stderr.read_text()
+    # ASC lines: "<time> 1  100  Rx  d 8 ..." (tau received), "... 201  Tx ..." (setpoint sent)
+    assert re.search(r" 100 +Rx +d 8 ", text) and re.search(r" 201 +Tx +d 8 ", text), text[:2000]
+    err = gw.stderr.read_text()
+    assert "stopped after" in err
+    print("gateway summary:", err[err.index("stopped after") :])

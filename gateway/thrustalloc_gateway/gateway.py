@@ -157,6 +157,9 @@ class Gateway:
             return False
         self.stats.rx_frames += 1
         if self.traffic_log is not None:
+            # socketcan marks frames from other sockets of this host (all of them, on vcan) as not
+            # received; in the gateway's log they are.
+            msg.is_rx = True
             self.traffic_log(msg)
         res = self.codec.decode(msg)
         if isinstance(res, Rejected):
