@@ -70,6 +70,8 @@ class AllocatorState:
 
     @classmethod
     def from_bytes(cls, data: bytes) -> AllocatorState:
+        if len(data) < 8:
+            raise ValueError(f"not a thrust-allocator state: {len(data)} bytes")
         magic, m = struct.unpack_from("<4sI", data)
         if magic != b"TAS1" or len(data) != 8 + 8 * (2 * m + 3):
             raise ValueError("not a thrust-allocator state")

@@ -6,6 +6,11 @@ silent or loose:
 - (8) prints the second-order power term as W'' du^2; the Taylor model is 1/2 W'' du^2, used here
   (the paper's form would double the curvature and halve every Newton step on the thrust).
 - W'' is infinite at u = 0: see cost.power_curvature.
+- An idle thruster (u_k = 0) has a zero column u_k dB/dalpha in (9): the QP sees no use in turning it,
+  so it stays idle wherever it points (e.g. splayed by the penalty to where its thrust would add the
+  wrong yaw) while the command goes unattained. Unidirectional thrusters (u_min >= 0) are therefore
+  linearised at max(u_k, power_smoothing): the QP sees which way turning would help, at the price of
+  a prediction error of at most power_smoothing * |dalpha| (~2 N here) that the next sample corrects.
 - With more than one iteration per sample the azimuth term stays (alpha - alpha_prev)' Omega (...) about
   the previous *sample*, and the rate bounds stay relative to it: iterations refine, they do not add rate.
 - The QP is scaled (x = S x~ with S = diag(1/sqrt(H))) so every backend sees H = I whatever the
@@ -160,6 +165,9 @@ class SqpStep:
         m = self.vessel.m
         self.weights = weights
         self._power = PowerModel(self.vessel.k, weights.power_smoothing)
+        # Only unidirectional thrusters (u_min >= 0) have a side to turn towards; see build().
+        self._u_floor = np.where(self.vessel.u_min >= 0.0, weights.power_smoothing, -np.inf)
+        self._u_floor_on = bool(np.isfinite(self._u_floor).any())
         self._two_omega = 2.0 * np.asarray(weights.omega, dtype=float)
         # The azimuth and slack variables' scaling is constant: their curvatures 2 Omega and 2 Q are.
         self._s[m : 2 * m] = 1.0 / np.sqrt(self._two_omega)
@@ -185,7 +193,10 @@ class SqpStep:
         pen = penalty_gradient(v, w, lin, bounds) if w.rho else 0.0
         f[m : 2 * m] = (self._two_omega * (lin.alpha - alpha_prev) + pen) * s_a
         a[:, :m] = lin.b * s_u
-        a[:, m : 2 * m] = lin.db * (u_k * s_a)  # d(B u)/d(alpha), constraint (9)
+        # d(B u)/d(alpha), constraint (9), with idle thrusters linearised at a small virtual thrust (see
+        # the module docstring): at u = 0 the exact column is zero and an idle azimuth would never turn.
+        u_lin = np.maximum(u_k, self._u_floor) if self._u_floor_on else u_k
+        a[:, m : 2 * m] = lin.db * (u_lin * s_a)
         p.b_eq = tau - lin.b @ u_k
         p.lb[: 2 * m] = (bounds.lo - z_k) / s_z
         p.ub[: 2 * m] = (bounds.hi - z_k) / s_z
