@@ -11,6 +11,7 @@ import pytest
 from conftest import paper_dict, write_vessel
 from hypothesis import given, settings
 from hypothesis import strategies as st
+
 from thrustalloc_gateway import dbc as proto
 from thrustalloc_gateway.codec import Codec, CounterCheck, DbcError, Decoded, Reason, Rejected
 from thrustalloc_gateway.config import DEFAULT_DBC, ConfigError, load_config, parse_config

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import can
 import numpy as np
 import pytest
+
 from thrustalloc.vessel import Vessel, load_vessel
 from thrustalloc_gateway.bus import BusLink
 from thrustalloc_gateway.codec import Codec
@@ -233,3 +234,15 @@ def test_fixed_trigger_runs_on_the_clock() -> None:
         rate = (rig.peer.snap.status_count - n0) / (time.monotonic() - t0)
         assert 0.8 / T <= rate <= 1.2 / T
         assert rig.gw.stats.tau_cycles == 0
+
+
+def test_feedback_timeout_faults_a_silent_thruster() -> None:
+    for rig in _start(feedback_timeout_cycles=3.0):
+        tau = (100000.0, 0.0, 0.0)
+        for k in range(12):
+            for i in range(4):
+                if i != 0 or k < 2:  # thruster 1 stops reporting after two cycles
+                    rig.peer.send_feedback(i, False)
+            rig.drive(tau, 1)
+        u, _ = rig.peer.thrusts_azimuths()
+        assert u[0] == 0 and np.all(u[1:] >= 0) and u[1:].sum() > 0

@@ -244,15 +244,16 @@ def test_cansend_candump_interop(gw: Gw) -> None:
     assert len(frames) == 16 and all(f.startswith("100#") for f in frames)
     rejected = gw.peer.snap.status["RejectedFrames"]
     dump = subprocess.Popen(["candump", "-L", CHANNEL], stdout=subprocess.PIPE, text=True)
-    states = []
     try:
         time.sleep(0.2)
         for f in frames[:12]:
             subprocess.run(["cansend", CHANNEL, f], check=True, timeout=10)
-            gw.peer.pump(gw.T)
-            states.append(gw.peer.snap.status["State"])
+            # Each frame starts a cycle at once (spawning cansend in the VM may take longer than the
+            # 0.3 s timeout, so the gateway may fall back to the safe state between frames).
+            gw.peer.wait_status(2 + 4 * SLACK, lambda s: s["State"] == STATE_RUNNING)
+            gw.peer.pump(0.02)  # the slack and timing frames of the same cycle
         s = gw.peer.snap
-        assert s.status["State"] == STATE_RUNNING and s.status["RejectedFrames"] == rejected, (states, s.status)
+        assert s.status["RejectedFrames"] == rejected, s.status
         assert_tracks(gw, (100000.0, 0.0, 100000.0))
     finally:
         time.sleep(0.2)

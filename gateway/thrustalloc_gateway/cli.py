@@ -293,6 +293,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     except BrokenPipeError:
         return 0
+    except KeyboardInterrupt:  # before the loop's own handler is installed (FMU loading)
+        return 130
 
 
 if __name__ == "__main__":

@@ -1,0 +1,87 @@
+"""The gateway's production path on the host: the built FMU through fmpy, its variables found by name,
+its limits checked against the DBC, and the loop stepping it on python-can's `virtual` bus."""
+
+from __future__ import annotations
+
+import threading
+from pathlib import Path
+
+import can
+import numpy as np
+import pytest
+from conftest import paper_dict, write_vessel
+
+from thrustalloc.vessel import load_vessel
+from thrustalloc_gateway.app import build_gateway, make_stepper
+from thrustalloc_gateway.cli import main
+from thrustalloc_gateway.config import ConfigError, GatewayConfig
+from thrustalloc_gateway.gateway import STATE_RUNNING
+from thrustalloc_gateway.peer import Peer, achieved_tau, quantisation_bound
+from thrustalloc_gateway.stepper import FmuStepper, LibraryStepper
+
+
+@pytest.fixture(scope="module")
+def fmu(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from thrustalloc.fmu_build import build_fmu
+
+    return build_fmu(None, tmp_path_factory.mktemp("fmu")).fmu
+
+
+def test_fmu_stepper_matches_the_library(fmu: Path) -> None:
+    v = load_vessel()
+    st = FmuStepper(fmu)
+    lib = LibraryStepper(v)
+    try:
+        assert st.m == 4 and st.dt == v.sample_time and st.vessel_file is not None
+        assert st.limits() == lib.limits()
+        faults = np.array([False, False, True, False])
+        for k in range(5):
+            tau = np.array([50000.0 + 1000 * k, 0.0, 20000.0])
+            a, b = st.step(tau, faults), lib.step(tau, faults)
+            np.testing.assert_allclose(a.u, b.u, atol=1e-6)
+            np.testing.assert_allclose(a.alpha, b.alpha, atol=1e-12)
+            assert a.status == b.status and a.iterations == b.iterations
+            np.testing.assert_allclose(a.slack, b.slack, atol=1e-6)
+            assert a.power == pytest.approx(b.power) and a.det_bbt == pytest.approx(b.det_bbt)
+    finally:
+        st.close()
+
+
+def test_vessel_mismatch_is_refused(fmu: Path, tmp_path: Path) -> None:
+    d = paper_dict()
+    d["name"] = "other_vessel"
+    other = write_vessel(tmp_path, d)
+    with pytest.raises(ConfigError, match="'other_vessel', but the FMU .* was built for 'paper_4azimuth'"):
+        make_stepper(GatewayConfig(fmu=fmu, vessel=str(other)))
+    make_stepper(GatewayConfig(fmu=fmu, vessel="paper_4azimuth")).close()
+
+
+def test_check_command(fmu: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["check", "--fmu", str(fmu)]) == 0
+    out = capsys.readouterr().out
+    assert "4 thrusters, 10 Hz" in out and "thruster 4: thrust [0, 100000] N" in out
+
+
+def test_loop_steps_the_fmu(fmu: Path) -> None:
+    cfg = GatewayConfig(fmu=fmu)
+    gw = build_gateway(cfg, {"interface": "virtual", "channel": "gw_fmu"})
+    bus = can.Bus(interface="virtual", channel="gw_fmu")
+    th = threading.Thread(target=gw.run, daemon=True)
+    th.start()
+    try:
+        peer = Peer(bus, gw.codec)
+        peer.wait_status(5.0)
+        tau = (100000.0, 0.0, 100000.0)
+        for _ in range(8):
+            peer.send_tau(*tau)
+            peer.pump(0.1)
+        assert peer.snap.status["State"] == STATE_RUNNING
+        v = load_vessel()
+        u, a = peer.thrusts_azimuths()
+        tol = quantisation_bound(gw.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])
+        assert np.all(np.abs(achieved_tau(u, a, v.x, v.y) - np.array(tau)) <= tol)
+        assert gw.stats.tau_cycles >= 7 and gw.stats.rejected_total == 0
+    finally:
+        gw.stop()
+        th.join(5.0)
+        bus.shutdown()
