@@ -10,6 +10,7 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
 from thrustalloc.vessel import Vessel, load_vessel, parse_vessel, vessel_path
 
 

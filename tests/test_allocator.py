@@ -19,6 +19,7 @@ from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from numpy.typing import NDArray
 from scipy.optimize import minimize
+
 from thrustalloc import Allocation, Allocator, AllocatorState, Status
 from thrustalloc.vessel import Vessel, load_vessel
 
@@ -214,6 +215,30 @@ def test_cleared_fault_brings_thruster_back_within_rate_limits() -> None:
     assert not rs[-1].status & Status.SATURATED
 
 
+def test_recovered_thruster_with_minimum_thrust_restarts_within_limits() -> None:
+    """A thruster that must always run (u_min > 0) and is thrust-rate limited: a fault drops it to 0 at
+    once; on recovery the magnitude limit wins over the rate limit (it cannot climb from 0 to u_min in one
+    sample), and from there on it is rate limited again."""
+    d = paper_dict()
+    d["thruster"][0].update(u_min=5e3, thrust_rate_max=2e4)  # 2 kN per 0.1 s sample
+    v = make_vessel(d)
+    alloc = Allocator(v)
+    tau = np.array([2e5, 0.0, 0.0])
+    run(alloc, tau, 100)
+    faults = np.array([True, False, False, False])
+    assert run(alloc, tau, 10, faults)[-1].u[0] == 0.0
+    none = np.zeros(4, dtype=bool)
+    prev = alloc.get_state()
+    r = alloc.step(tau, none)
+    assert v.u_min[0] <= r.u[0] <= v.u_max[0]
+    assert r.u[0] <= v.u_min[0] + v.thrust_rate_max[0] * v.sample_time + TOL
+    for _ in range(100):
+        prev = alloc.get_state()
+        r = alloc.step(tau, none)
+        check_sample(v, prev, tau, none, v.sample_time, r)
+    assert r.u[0] > 2 * v.u_min[0]  # climbed back to share the load
+
+
 def test_all_faulted() -> None:
     v = PAPER
     alloc = Allocator(v)
@@ -342,17 +367,9 @@ def q_norm(v: Vessel, s: Array) -> float:
     return math.sqrt(float(s @ (np.asarray(v.weights.Q) * s)))
 
 
-_IDLE_STALL = (
-    "BUG (local SQP stall at zero thrust): for an idle azimuth (u_i = 0) the force Jacobian column "
-    "u_i dB_i/dalpha of (9) is zero, so the QP sees no benefit in turning it. Here the singularity "
-    "penalty first splays the starboard thrusters to about -21 deg, where thrust would add the wrong yaw; "
-    "they then stay idle there and the yaw error stays ~12 % above the static best effort (all four "
-    "thrusters turned to make yaw)"
-)
-
 SATURATING: dict[str, Any] = {
     "10x surge": [4e6, 0.0, 0.0],
-    "10x yaw": pytest.param([0.0, 0.0, 1e7], marks=pytest.mark.xfail(strict=True, reason=_IDLE_STALL)),
+    "10x yaw": [0.0, 0.0, 1e7],  # needs idle thrusters turned round to add yaw
     "surge and sway beyond reach": [1e6, 5e5, 0.0],
     "sway with surge just beyond the sector": [1e5, 5e4, 0.0],
     "pure sway": [0.0, 1e5, 0.0],
@@ -424,20 +441,77 @@ def test_constant_attainable_command_converges(alpha_deg: list[float], u_frac: l
 
 
 def test_sqp_iterations_reach_the_same_limits_and_converge() -> None:
-    """Three SQP iterations per sample: the rate limit still applies per sample, not per iteration."""
+    """Three SQP iterations per sample: the rate limit still applies per sample, not per iteration, and the
+    steady state is the same (both are fixed points of the same first-order conditions)."""
     v = PAPER
     tau = np.array([1e5, 0.0, 5e5])
     one, three = Allocator(v), Allocator(v, sqp_iterations=3)
     prev1, prev3 = one.get_state(), three.get_state()
     none = np.zeros(4, dtype=bool)
-    for _ in range(300):
+    for _ in range(600):
         r1, r3 = one.step(tau), three.step(tau)
         check_sample(v, prev1, tau, none, v.sample_time, r1)
         check_sample(v, prev3, tau, none, v.sample_time, r3)
         prev1, prev3 = one.get_state(), three.get_state()
     assert np.linalg.norm(r3.slack) <= 1e-3 * np.linalg.norm(tau)
-    # a better-converged SQP never ends up with a worse criterion than a single iteration
-    assert r3.power <= 1.05 * r1.power
+    np.testing.assert_allclose(r3.alpha, r1.alpha, atol=math.radians(0.01))
+    np.testing.assert_allclose(r3.u, r1.u, rtol=1e-4)
+
+
+def _criterion_parts(v: Vessel, tau: Array, u: Array, alpha: Array) -> Array:
+    """The three terms of criterion (3) at alpha = alpha_0 (power, s'Qs with s = tau - B u, penalty);
+    alpha may be complex (complex-step derivatives), det written out so no conjugation sneaks in."""
+    w = v.weights
+    c, sn = np.cos(alpha), np.sin(alpha)
+    b = np.array([c, sn, v.x * sn - v.y * c])
+    s = tau - b @ u
+    mm = b @ b.T
+    det = (mm[0, 0] * (mm[1, 1] * mm[2, 2] - mm[1, 2] * mm[2, 1])
+           - mm[0, 1] * (mm[1, 0] * mm[2, 2] - mm[1, 2] * mm[2, 0])
+           + mm[0, 2] * (mm[1, 0] * mm[2, 1] - mm[1, 1] * mm[2, 0]))
+    return np.array([np.sum(v.k * np.abs(u) ** 1.5), s @ (np.asarray(w.Q) * s), w.rho / (w.epsilon + det)])
+
+
+def _criterion_gradients(v: Vessel, tau: Array, u: Array, alpha: Array) -> tuple[Array, Array]:
+    """d/du and d/d(alpha) of each term (rows), by central differences in u and complex step in alpha.
+
+    (Central differences in alpha are useless here: Q = 1000 times the curvature of B u makes their
+    truncation error larger than the residual being checked.)"""
+    gu, ga = np.zeros((3, v.m)), np.zeros((3, v.m))
+    for i in range(v.m):
+        a = alpha.astype(complex)
+        a[i] += 1e-30j
+        ga[:, i] = _criterion_parts(v, tau, u, a).imag / 1e-30
+        e = np.zeros(v.m)
+        e[i] = h = 1e-6 * max(abs(u[i]), 1.0)
+        gu[:, i] = (_criterion_parts(v, tau, u + e, alpha) - _criterion_parts(v, tau, u - e, alpha)).real / (2 * h)
+    return gu, ga
+
+
+@pytest.mark.parametrize(
+    "command", [[1e5, 0.0, 5e5], [2e5, 0.0, 0.0], [1.5e5, 2e4, -3e5], [1e6, 5e5, 0.0]],
+    ids=["surge-yaw", "surge", "surge-sway-yaw", "saturated"],
+)
+def test_steady_state_is_a_kkt_point_of_the_nonlinear_problem(command: list[float]) -> None:
+    """Once the azimuths stop (alpha = alpha_0, the rate limits inactive) the allocation must be a
+    first-order point of the nonlinear problem (3)-(6) itself, not only of its QP model: each variable's
+    derivative of J vanishes, or points out of the bound the variable sits on."""
+    v = PAPER
+    tau = np.array(command)
+    rs = run(Allocator(v), tau, 800)
+    r = rs[-1]
+    assert np.abs(r.alpha - rs[-2].alpha).max() < 1e-12  # settled
+    gu, ga = _criterion_gradients(v, tau, r.u, r.alpha)
+    for grad, scale, x, lo, hi in (
+        (gu.sum(0), np.abs(gu).sum(0), r.u, v.u_min, v.u_max),
+        (ga.sum(0), np.abs(ga).sum(0), r.alpha, v.alpha_min, v.alpha_max),
+    ):
+        tol = 1e-4 * scale + 1e-9
+        at_lo, at_hi = x <= lo + 1e-9, x >= hi - 1e-9
+        free = ~at_lo & ~at_hi
+        assert np.all(np.abs(grad[free]) <= tol[free]), (grad, scale)
+        assert np.all(grad[at_lo] >= -tol[at_lo]), grad  # J would fall only by going below the bound
+        assert np.all(grad[at_hi] <= tol[at_hi]), grad
 
 
 def test_sqp_iterations_must_be_positive() -> None:
@@ -499,11 +573,6 @@ def test_state_bytes_round_trip_and_rejects_garbage() -> None:
         Allocator(MIXED).set_state(AllocatorState(np.zeros(3), np.zeros(3), np.zeros(3)))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG AllocatorState.from_bytes: data shorter than the 8-byte header (e.g. b'' from an empty "
-    "FMU state or CAN payload) raises struct.error, not the documented ValueError",
-)
 @pytest.mark.parametrize("bad", [b"", b"TAS1"])
 def test_state_from_short_bytes_is_value_error(bad: bytes) -> None:
     with pytest.raises(ValueError):
@@ -700,10 +769,10 @@ def test_mixed_vessel_fixed_thrusters_never_turn_and_reverse() -> None:
     assert rs[1].u[main] < 0
 
 
-@pytest.mark.xfail(strict=True, reason=_IDLE_STALL.split(". Here")[0] + (
-    ". Here the aft azimuths (full circle, 10 deg/s) sit idle pointing ahead while the command is astern "
-    "beyond the main propeller's -20 kN: they never turn round, and 10 kN stays unattained after 60 s"))
 def test_idle_azimuths_turn_round_for_an_attainable_astern_command() -> None:
+    """An idle azimuth (u = 0) has no first-order effect on B u, so a plain linearisation never turns it;
+    here the aft azimuths point ahead while the command is astern beyond the main propeller's -20 kN, and
+    they must turn round (18 s at 10 deg/s) to meet it."""
     v = MIXED
     alloc = Allocator(v)
     run(alloc, [1e5, 0.0, 0.0], 100)

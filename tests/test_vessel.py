@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 import pytest
 from conftest import make_vessel, paper_dict, write_vessel
+
 from thrustalloc.vessel import Vessel, VesselError, load_vessel, vessel_path
 
 
