@@ -106,6 +106,12 @@ def check_sample(
         np.testing.assert_allclose(used, prev.tau, rtol=1e-12, atol=1e-6)
     elif not r.status & Status.INPUT_CLAMPED:
         np.testing.assert_allclose(used, tau_cmd, rtol=1e-12, atol=1e-6)
+    if finite and np.any(np.abs(tau_cmd) > 1e6 * v.tau_bound):
+        assert r.status & Status.INPUT_CLAMPED  # absurd: a million times what the thrusters can give
+    if finite and np.all(np.abs(tau_cmd) <= v.tau_bound):
+        assert not r.status & Status.INPUT_CLAMPED  # within what the thrusters could ever produce
+    if np.any(np.abs(r.slack) > 0.01 * v.tau_bound):
+        assert r.status & Status.SATURATED  # 1 % of the attainable range missed is not "attained"
     assert bool(r.status & Status.ALL_FAULTED) == bool(faults.all())
     if faults.all():
         assert np.all(r.u == 0.0)
@@ -115,8 +121,10 @@ def check_sample(
 
 _special = st.sampled_from([math.nan, math.inf, -math.inf, 1e300, -1e300, 1e12, -1e9, 5e-324])
 _fraction = st.floats(-1.2, 1.2)  # of the vessel's tau_bound on that axis
+# Mostly fractions of the attainable range; sometimes special values or any float at all. A value with
+# |value| <= 1.2 is taken as a fraction of tau_bound, anything else (NaN, inf, huge) as it is.
 _component = st.one_of(_fraction, _fraction, _fraction, _fraction, _fraction, _fraction, _special,
-                       st.floats(allow_nan=True, allow_infinity=True).map(lambda x: x * 1e-6 + 0.0))
+                       st.floats(allow_nan=True, allow_infinity=True))
 _command = st.one_of(
     st.just(None), st.just(None), st.just(None), st.just(None),  # hold the previous command
     st.tuples(_component, _component, _component),

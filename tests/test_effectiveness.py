@@ -240,7 +240,8 @@ def test_hessian_second_order_taylor(paper_vessel: Vessel) -> None:
 
         def rem(t: float, alpha: Array = alpha, d: Array = d, det0: float = det0, g: Array = g,
                 hess: Array = hess) -> float:
-            return manipulability(alpha + t * d, x, y)[0] - det0 - t * g @ d - 0.5 * t * t * d @ hess @ d
+            taylor = det0 + t * float(g @ d) + 0.5 * t * t * float(d @ hess @ d)
+            return manipulability(alpha + t * d, x, y)[0] - taylor
 
         r1, r2 = abs(rem(1e-2)), abs(rem(5e-3))
         assert r2 < 0.2 * r1 or r1 < 1e-9 * det_scale(alpha, x, y)
