@@ -72,12 +72,21 @@ def test_libcosim_steps_two_instances(fmu_path: Path, vessel: Vessel) -> None:
     np.testing.assert_allclose(alpha_a, ref.alpha, rtol=0, atol=1e-9)
     np.testing.assert_allclose(achieved, cmd, rtol=1e-3, atol=1.0)
     assert np.all((vessel.u_min - 1e-9 <= u_a) & (u_a <= vessel.u_max + 1e-9))
-    # The second instance saw no command: independent of the first.
-    assert obs.last_real_values(b, thrust) == [0.0] * vessel.m
+    # The second instance, its own weights and no command, follows its own library twin, not the first.
+    other = library_allocator(vessel, {"weights.rho": 1e6})
+    for _ in range(steps):
+        ref_b = other.step(np.zeros(3))
+    np.testing.assert_allclose(obs.last_real_values(b, thrust), ref_b.u, rtol=1e-9, atol=1e-6)
+    assert np.all(np.abs(obs.last_real_values(b, thrust)) < 1.0)
 
 
 SOURCE_FMU_SCRIPT = '''
+import ctypes
+
 from pythonfmu import Fmi2Causality, Fmi2Slave, Real
+
+# pythonfmu 0.7's loader drops a reference to this namespace per instantiation (see fmu_build.ENTRY_SOURCE).
+ctypes.pythonapi.Py_IncRef(ctypes.py_object(globals()))
 
 
 class DpCommandSource(Fmi2Slave):

@@ -120,7 +120,7 @@ def test_steps_and_ramps(fmu_path: Path, vessel: Vessel) -> None:
     # Whenever a step reports the command attained, it is (to the saturation threshold).
     ok = out["status"] == Status.OK
     assert np.all(np.abs(out["slack"][ok]) <= 1e-3 * vessel.tau_bound + 1e-9)
-    assert np.all(np.diff(out["tau"][:100], axis=0) == 0)  # nothing commanded, nothing produced
+    assert np.all(np.abs(out["tau"][:100]) <= 1e-3 * vessel.tau_bound)  # nothing commanded, ~nothing produced
 
 
 def test_fault_mid_run_and_recovery(fmu_path: Path, vessel: Vessel) -> None:
@@ -356,6 +356,26 @@ def test_fixed_parameters_cannot_change_after_initialization(fmu_path: Path, ves
         assert inst.outputs()["u"][0] > 1.0
 
 
-def test_invalid_fixed_parameters_fail_initialization_with_the_reason(fmu_path: Path) -> None:
-    with pytest.raises(RuntimeError, match=r"thruster\[1\]\.thrustMin must be <= thrustMax"):
-        FmuInstance(fmu_path, "badfixed", params={"thruster[1].thrustMin": 2e5})
+def test_invalid_fixed_parameters_are_refused_with_the_reason(fmu_path: Path, vessel: Vessel) -> None:
+    with FmuInstance(fmu_path, "badfixed", params={"thruster[1].thrustMin": 2e5}) as inst:
+        assert any(s == 3 and "thruster[1].thrustMin must be <= thrustMax" in msg for s, _c, msg in inst.logs)
+        assert inst.get("thruster[1].thrustMin") == vessel.u_min[0]  # what is read is what is used
+        assert inst.step([2e4, 0.0, 0.0]) == 0
+        assert np.all(inst.outputs()["u"] <= vessel.u_max)
+
+
+def test_a_foreign_state_is_refused_and_the_instance_goes_on(fmu_path: Path) -> None:
+    with FmuInstance(fmu_path, "foreign") as inst:
+        assert inst.step([2e4, 0.0, 0.0]) == 0
+        before = inst.read()
+        inst.set_state(b"not a state at all")
+        assert inst.read() == before
+        assert any(s == 3 and "not a thrust-allocation FMU state" in msg for s, _c, msg in inst.logs)
+        assert inst.step([2e4, 0.0, 0.0]) == 0
+
+
+def test_wrongly_typed_access_is_an_error_message_not_a_crash(fmu_path: Path) -> None:
+    with FmuInstance(fmu_path, "wrongtype") as inst:
+        assert inst.fmu.getReal([inst.vr["status"]]) == [0.0]  # an Integer read as Real
+        assert any(s == 3 and "not all of" in msg for s, _c, msg in inst.logs)
+        assert inst.step([2e4, 0.0, 0.0]) == 0

@@ -10,13 +10,14 @@ the FMU ships a two-line entry module (written by `fmu_build`) that subclasses `
 
 from __future__ import annotations
 
+import functools
 import json
 import math
 import traceback
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 import numpy as np
 from pythonfmu.enums import Fmi2Causality, Fmi2Status, Fmi2Variability
@@ -150,6 +151,37 @@ _FLAG_TEXT = {
 _WARNING_FLAGS = Status.INPUT_CLAMPED | Status.INPUT_REJECTED | Status.SOLVER_FALLBACK | Status.ALL_FAULTED
 
 
+F = TypeVar("F", bound=Callable[..., Any])
+
+
+def _never_raise(fallback: Callable[..., Any]) -> Callable[[F], F]:
+    """pythonfmu 0.7 answers a Python exception with fmi2Fatal after releasing the instance's Python
+    objects, and releases them again in fmi2FreeInstance: the interpreter's heap is corrupted (a crash
+    at some later garbage collection). So no FMI entry point of the adapter raises: errors go to the FMI
+    logger and the call returns `fallback(*args)`."""
+
+    def deco(fn: F) -> F:
+        @functools.wraps(fn)
+        def guarded(self: ThrustAllocatorSlave, *args: Any) -> Any:
+            try:
+                return fn(self, *args)
+            except Exception:  # noqa: BLE001 - see above
+                self.log(f"{fn.__name__} failed:\n{traceback.format_exc()}", Fmi2Status.error)
+                return fallback(*args)
+
+        return guarded  # type: ignore[return-value]
+
+    return deco
+
+
+def _zeros(vrs: Sequence[int], *_: Any) -> list[int]:
+    return [0] * len(vrs)
+
+
+def _nothing(*_: Any) -> None:
+    return None
+
+
 class ThrustAllocatorSlave(Fmi2Slave):
     """Thin adapter: FMI values in a flat list indexed by value reference, one Allocator per instance."""
 
@@ -226,30 +258,36 @@ class ThrustAllocatorSlave(Fmi2Slave):
         return model_description_element(self.file_vessel, content_guid(digest))
 
     # Fast paths: the C++ wrapper calls these with lists; pythonfmu's own versions look each vr up in a dict.
+    @_never_raise(_zeros)
     def get_real(self, vrs: Sequence[int]) -> list[float]:
         if not self._real_vrs.issuperset(vrs):
             raise TypeError(f"not all of {list(vrs)} are Real variables")
         v = self._values
         return [v[r] for r in vrs]
 
+    @_never_raise(_zeros)
     def get_integer(self, vrs: Sequence[int]) -> list[int]:
         if not self._int_vrs.issuperset(vrs):
             raise TypeError(f"not all of {list(vrs)} are Integer variables")
         v = self._values
         return [v[r] for r in vrs]  # type: ignore[misc]
 
+    @_never_raise(_zeros)
     def get_boolean(self, vrs: Sequence[int]) -> list[bool]:
         if not self._bool_vrs.issuperset(vrs):
             raise TypeError(f"not all of {list(vrs)} are Boolean variables")
         v = self._values
         return [v[r] for r in vrs]  # type: ignore[misc]
 
+    @_never_raise(_nothing)
     def set_real(self, vrs: Sequence[int], values: Sequence[float]) -> None:
         self._set_many(vrs, values, self._real_vrs, float)
 
+    @_never_raise(_nothing)
     def set_integer(self, vrs: Sequence[int], values: Sequence[int]) -> None:
         self._set_many(vrs, values, self._int_vrs, int)
 
+    @_never_raise(_nothing)
     def set_boolean(self, vrs: Sequence[int], values: Sequence[bool]) -> None:
         self._set_many(vrs, values, self._bool_vrs, bool)
 
@@ -284,6 +322,7 @@ class ThrustAllocatorSlave(Fmi2Slave):
                  Fmi2Status.error)
 
     # --- FMI life cycle ---------------------------------------------------------------------------------
+    @_never_raise(_nothing)
     def exit_initialization_mode(self) -> None:
         vessel = self._vessel_from_parameters()
         if vessel != self.vessel:
@@ -293,6 +332,7 @@ class ThrustAllocatorSlave(Fmi2Slave):
         self._reset_allocator()
         self._initialized = True
 
+    @_never_raise(lambda *_: False)
     def do_step(self, current_time: float, step_size: float) -> bool:
         if not (math.isfinite(step_size) and step_size > 0.0):
             self.log(f"t={current_time:g}: step size {step_size!r} refused: must be finite and > 0",
@@ -328,6 +368,7 @@ class ThrustAllocatorSlave(Fmi2Slave):
     # --- FMU state --------------------------------------------------------------------------------------
     # The state object handed to the host is the serialized bytes themselves: immutable, exact (JSON
     # floats round-trip; NaN inputs are kept as NaN), and serialization is the identity.
+    @_never_raise(lambda *_: b"")
     def _get_fmu_state(self) -> bytes:
         doc = {
             "magic": STATE_MAGIC,
@@ -343,6 +384,7 @@ class ThrustAllocatorSlave(Fmi2Slave):
         }
         return json.dumps(doc, allow_nan=True).encode("utf-8")
 
+    @_never_raise(_nothing)
     def _set_fmu_state(self, state: bytes) -> None:
         doc = _parse_state(state)
         if doc["vessel"] != self.file_vessel.name or len(doc["values"]) != len(self._values):
@@ -366,8 +408,7 @@ class ThrustAllocatorSlave(Fmi2Slave):
 
     @staticmethod
     def _fmu_state_from_bytes(state: bytes) -> bytes:
-        _parse_state(state)
-        return bytes(state)
+        return bytes(state)  # validated (and refused with a message) by _set_fmu_state
 
     # --- mapping to the library -------------------------------------------------------------------------
     def _param(self, name: str, i: int) -> float:
@@ -397,9 +438,12 @@ class ThrustAllocatorSlave(Fmi2Slave):
                 alpha_init=p["azimuthInit"], u_init=p["thrustInit"],
             ))
         if problems:
-            msg = "invalid fixed parameters: " + "; ".join(problems)
-            self.log(msg, Fmi2Status.fatal)
-            raise ValueError(msg)
+            # Not fatal (see _never_raise): the vessel file's values, shown in the variables too.
+            self.log("invalid fixed parameters: " + "; ".join(problems) + "; using the vessel file's values "
+                     "for all fixed parameters", Fmi2Status.error)
+            for vr in self._fixed_vrs:
+                self._values[vr] = _initial_value(self.variables[vr])
+            return fv
         new = tuple(thrusters)
         if new == fv.thrusters:
             return fv
