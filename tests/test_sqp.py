@@ -39,8 +39,8 @@ def sampled_qps(n_samples: int = 400, every: int = 25) -> list[QPProblem]:
     out = []
     for k, tau in enumerate(commands(v, n_samples)):
         if k % every == 0 and k > 0:
-            p = alloc._sqp.build(tau, alloc._lin, alloc._z, alloc._z[v.m :], alloc.sample_bounds(None, v.sample_time))
-            out.append(QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy()))
+            p, _ = alloc.qp(tau)
+            out.append(p)
         alloc.step(tau)
     return out
 

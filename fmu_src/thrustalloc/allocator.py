@@ -17,9 +17,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from .cost import power
-from .qp import DEFAULT_BACKEND, make_backend
-from .sqp import Linearisation, SampleBounds, SqpStep
+from .qp import DEFAULT_BACKEND, QPProblem, make_backend
+from .sqp import SampleBounds, SqpStep
 from .vessel import Vessel, Weights
 
 Array = NDArray[np.float64]
@@ -38,6 +37,10 @@ class Status(enum.IntFlag):
     INPUT_REJECTED = 4  # tau not finite: last accepted command used
     SOLVER_FALLBACK = 8  # QP failed: previous azimuths held, thrust kept within limits
     ALL_FAULTED = 16  # no healthy thruster
+
+
+_SATURATED, _CLAMPED, _REJECTED = int(Status.SATURATED), int(Status.INPUT_CLAMPED), int(Status.INPUT_REJECTED)
+_FALLBACK, _ALL_FAULTED = int(Status.SOLVER_FALLBACK), int(Status.ALL_FAULTED)
 
 
 @dataclass
@@ -94,36 +97,37 @@ class Allocator:
         self.backend = make_backend(backend)
         self._sqp = SqpStep(vessel, weights or vessel.weights, self.backend)
         self.sqp_iterations = sqp_iterations
-        m = v.m
-        # z = (u, alpha): one vector for limits, rates and the recovery, so each is one operation.
-        self._z_min = np.concatenate([v.u_min, v.alpha_min])
-        self._z_max = np.concatenate([v.u_max, v.alpha_max])
-        self._z_rate = np.concatenate([v.thrust_rate_max, v.rate_max])
+        self._m = v.m
+        # z = (u, alpha) as one list of floats: limits, rates and the recovery act on it element-wise.
+        self._z_min = np.concatenate([v.u_min, v.alpha_min]).tolist()
+        self._z_max = np.concatenate([v.u_max, v.alpha_max]).tolist()
+        self._z_rate = np.concatenate([v.thrust_rate_max, v.rate_max]).tolist()
         self._thrust_rate_limited = bool(np.isfinite(v.thrust_rate_max).any())
-        self._rate_dt: tuple[float, Array] = (-1.0, self._z_rate)
+        self._rate_dt: tuple[float, list[float]] = (-1.0, self._z_rate)
+        self._k = v.k.tolist()
         tau_bound = v.tau_bound
         self._tau_limit = (TAU_CLAMP_FACTOR * tau_bound).tolist()
         self._saturation = (SATURATION_FRACTION * tau_bound).tolist()
-        self._m = m
         self.reset()
 
     # --- state -----------------------------------------------------------------------------------------
     def reset(self, alpha: ArrayLike | None = None, u: ArrayLike | None = None) -> None:
         v = self.vessel
-        a = v.alpha_init if alpha is None else np.asarray(alpha, float)
-        uu = v.u_init if u is None else np.asarray(u, float)
-        self._set(np.minimum(np.maximum(np.concatenate([uu, a]), self._z_min), self._z_max), np.zeros(3))
+        a = v.alpha_init if alpha is None else np.asarray(alpha, float).reshape(v.m)
+        uu = v.u_init if u is None else np.asarray(u, float).reshape(v.m)
+        z = np.minimum(np.maximum(np.concatenate([uu, a]), self._z_min), self._z_max)
+        self._set(z.tolist(), [0.0, 0.0, 0.0])
 
-    def _set(self, z: Array, tau: Array) -> None:
+    def _set(self, z: list[float], tau: list[float]) -> None:
         self._z = z
         self._tau = tau
         # Derived from alpha alone, so restoring a state restores it bit for bit.
-        self._lin = Linearisation.at(self._sqp.columns, z[self._m :])
+        self._lin = self._sqp.layout.linearise(z[self._m :])
 
     @property
     def state(self) -> AllocatorState:
         m = self._m
-        return AllocatorState(self._z[m:].copy(), self._z[:m].copy(), self._tau.copy())
+        return AllocatorState(np.array(self._z[m:]), np.array(self._z[:m]), np.array(self._tau))
 
     def get_state(self) -> AllocatorState:
         return self.state
@@ -132,7 +136,7 @@ class Allocator:
         m = self._m
         if state.alpha.shape != (m,) or state.u.shape != (m,) or state.tau.shape != (3,):
             raise ValueError(f"state is for {state.alpha.size} thrusters, vessel has {m}")
-        self._set(np.concatenate([state.u, state.alpha]).astype(float), state.tau.astype(float))
+        self._set(np.concatenate([state.u, state.alpha]).astype(float).tolist(), state.tau.astype(float).tolist())
 
     @property
     def weights(self) -> Weights:
@@ -148,82 +152,113 @@ class Allocator:
         self.weights = replace(self.weights, **changes)  # type: ignore[arg-type]
 
     # --- one sample ------------------------------------------------------------------------------------
-    def sample_bounds(self, faults: NDArray[np.bool_] | None, dt: float) -> SampleBounds:
+    def _bounds(self, faults: list[bool] | None, dt: float) -> SampleBounds:
         """Thrust, sector and rate limits for this sample, intersected; faulted thrusters pinned."""
         if self._rate_dt[0] != dt:
-            self._rate_dt = (dt, self._z_rate * dt)
+            self._rate_dt = (dt, [r * dt for r in self._z_rate])
         z, rate, m = self._z, self._rate_dt[1], self._m
-        lo = np.maximum(self._z_min, z - rate)
-        hi = np.minimum(self._z_max, z + rate)
+        lo = [zmin if zmin > zi - r else zi - r for zmin, zi, r in zip(self._z_min, z, rate, strict=True)]
+        hi = [zmax if zmax < zi + r else zi + r for zmax, zi, r in zip(self._z_max, z, rate, strict=True)]
+        inside = True  # z within [lo, hi]: true by construction unless adjusted below
         if self._thrust_rate_limited:
-            # Magnitude limits take precedence over thrust-rate limits when both cannot hold (a recovered
-            # thruster whose u_min > 0 restarts at u_min).
-            empty = np.flatnonzero(lo[:m] > hi[:m])
-            lo[empty] = hi[empty] = np.minimum(np.maximum(z[empty], self._z_min[empty]), self._z_max[empty])
-        if faults is not None and np.count_nonzero(faults):
-            # A faulted thruster gives no thrust at once (overriding the thrust-rate limit), azimuth held.
-            idx = np.flatnonzero(faults)
-            lo[idx] = hi[idx] = 0.0
-            lo[idx + m] = hi[idx + m] = z[idx + m]
-        return SampleBounds(lo, hi)
+            for i in range(m):
+                if lo[i] > hi[i]:
+                    # Magnitude limits take precedence over thrust-rate limits when both cannot hold (a
+                    # recovered thruster whose u_min > 0 restarts at u_min).
+                    lo[i] = hi[i] = min(max(z[i], self._z_min[i]), self._z_max[i])
+                    inside = False
+        if faults is not None and any(faults):
+            for i, faulted in enumerate(faults):
+                if faulted:
+                    # A faulted thruster gives no thrust at once (overriding the thrust-rate limit) and
+                    # holds its azimuth.
+                    lo[i] = hi[i] = 0.0
+                    lo[m + i] = hi[m + i] = z[m + i]
+            inside = False
+        return SampleBounds(lo, hi, inside)
+
+    def _command(self, tau: ArrayLike) -> tuple[list[float], int]:
+        """The command this sample acts on: non-finite rejected (last accepted kept), absurd clamped."""
+        status = 0  # Status bits as a plain int on the hot path (IntFlag arithmetic costs ~1 us a step)
+        t = np.asarray(tau, dtype=float).reshape(3).tolist()
+        isfinite = math.isfinite
+        if not (isfinite(t[0]) and isfinite(t[1]) and isfinite(t[2])):
+            status |= _REJECTED
+            t = list(self._tau)
+        lx, ly, ln = self._tau_limit
+        if abs(t[0]) > lx or abs(t[1]) > ly or abs(t[2]) > ln:
+            status |= _CLAMPED
+            t = [min(max(x, -lim), lim) for x, lim in zip(t, self._tau_limit, strict=True)]
+        return t, status
+
+    def qp(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> tuple[QPProblem, Array]:
+        """The (scaled) QP the next step would solve first, and its scaling: for tests and benchmarks."""
+        t, _ = self._command(tau)
+        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(self._m).tolist()
+        bounds = self._bounds(f, self.vessel.sample_time if dt is None else float(dt))
+        z_k = self._z if bounds.contain_state else _clip(self._z, bounds)
+        problem, scaling = self._sqp.build(t, self._lin, z_k, self._z[self._m :], bounds)
+        return problem, np.array(scaling)
 
     def step(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> Allocation:
-        v, m = self.vessel, self._m
-        dt = v.sample_time if dt is None else float(dt)
+        m = self._m
+        dt = self.vessel.sample_time if dt is None else float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"step size must be finite and > 0, got {dt}")
-        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(m)
-        status = Status.OK
-        t = np.array(tau, dtype=float).reshape(3)
-        tx, ty, tn = t.tolist()
-        if not (math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tn)):
-            status |= Status.INPUT_REJECTED
-            t = self._tau.copy()
-            tx, ty, tn = t.tolist()
-        lx, ly, ln = self._tau_limit
-        if abs(tx) > lx or abs(ty) > ly or abs(tn) > ln:
-            status |= Status.INPUT_CLAMPED
-            t = np.array([min(max(tx, -lx), lx), min(max(ty, -ly), ly), min(max(tn, -ln), ln)])
-        if f is not None and np.count_nonzero(f) == m:
-            status |= Status.ALL_FAULTED
+        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(m).tolist()
+        t, status = self._command(tau)
+        if f is not None and all(f):
+            status |= _ALL_FAULTED
 
-        bounds = self.sample_bounds(f, dt)
+        bounds = self._bounds(f, dt)
         alpha_prev = self._z[m:]
         lin = self._lin  # at alpha_prev, computed when the previous sample finished
-        z_k = np.minimum(np.maximum(self._z, bounds.lo), bounds.hi)
+        z_k = self._z if bounds.contain_state else _clip(self._z, bounds)
         iterations = 0
         solver_status = "not_run"
         for it in range(self.sqp_iterations):
             if it > 0:
-                lin = Linearisation.at(self._sqp.columns, z_k[m:])
+                lin = self._sqp.layout.linearise(z_k[m:])
             res = self._sqp(t, lin, z_k, alpha_prev, bounds)
             iterations += res.qp.iterations
             solver_status = res.qp.status
             if not res.qp.ok:
-                status |= Status.SOLVER_FALLBACK
+                status |= _FALLBACK
                 break
-            moved = self.sqp_iterations > 1 and float(np.abs(res.z - z_k).max())
-            z_k = res.z
-            if self.sqp_iterations > 1 and moved < 1e-12 * float(self._z_max.max()):
-                break
+            if self.sqp_iterations > 1:
+                moved = max(abs(a - b) for a, b in zip(res.z, z_k, strict=True))
+                z_k = res.z
+                if moved < 1e-12 * max(self._z_max):
+                    break
+            else:
+                z_k = res.z
 
         u, alpha = z_k[:m], z_k[m:]
-        lin = Linearisation.at(self._sqp.columns, alpha)
-        achieved = lin.b @ u
-        slack = t - achieved
-        sx, sy, sn = slack.tolist()
+        lin = self._sqp.layout.linearise(alpha)
+        ax = ay = an = power = 0.0
+        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=True):
+            ax += b0 * ui
+            ay += b1 * ui
+            an += b2 * ui
+            au = abs(ui)
+            power += k * au * math.sqrt(au)  # W = k |u|^{3/2}, as cost.power
+        slack = [t[0] - ax, t[1] - ay, t[2] - an]
         lx, ly, ln = self._saturation
-        if abs(sx) > lx or abs(sy) > ly or abs(sn) > ln:
-            status |= Status.SATURATED
+        if abs(slack[0]) > lx or abs(slack[1]) > ly or abs(slack[2]) > ln:
+            status |= _SATURATED
         self._z, self._tau, self._lin = z_k, t, lin
         return Allocation(
-            u=u.copy(),
-            alpha=alpha.copy(),
-            tau=achieved,
-            slack=slack,
-            power=power(u, v.k),
+            u=np.array(u),
+            alpha=np.array(alpha),
+            tau=np.array([ax, ay, an]),
+            slack=np.array(slack),
+            power=power,
             det_bbt=lin.det,
-            status=status,
+            status=Status(status),
             solver_status=solver_status,
             iterations=iterations,
         )
+
+
+def _clip(z: list[float], bounds: SampleBounds) -> list[float]:
+    return [min(max(zi, lo), hi) for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=True)]

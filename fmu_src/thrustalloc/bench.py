@@ -83,13 +83,14 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
     m = vessel.m
     for k, tk in enumerate(tau):
         recorder.record = k % accuracy_every == 0 and k > 0
+        if recorder.record:
+            _, s = alloc.qp(tk)  # the scaling of the QP this step builds (same state, same command)
         t0 = time.perf_counter()
         r = alloc.step(tk)
         times.append(time.perf_counter() - t0)
         fallbacks += bool(r.status & Status.SOLVER_FALLBACK)
         if recorder.record and recorder.last is not None and recorder.last[1].ok:
             p, sol = recorder.last
-            s = alloc._sqp.scaling[: 2 * m + 3]  # noqa: SLF001 - unchanged since the solve
             ref = reference_solution(p)
             dalpha, dalpha_ref = (sol.x * s)[m : 2 * m], (ref * s)[m : 2 * m]
             sol_err = max(sol_err, float(np.degrees(np.abs(dalpha - dalpha_ref)).max()))
@@ -120,7 +121,7 @@ def bench_baselines(vessel: Vessel, tau: Array, n_nlp: int) -> dict[str, Any]:
     for k, tk in enumerate(tau[:n_nlp]):
         counted = k >= n_nlp // 10  # costs after the start-up transient
         for it, alloc in sqp.items():
-            prev = alloc._z[vessel.m :].copy()  # noqa: SLF001
+            prev = alloc.state.alpha
             t0 = time.perf_counter()
             r = alloc.step(tk)
             t_sqp[it].append(time.perf_counter() - t0)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import NDArray
 
@@ -32,19 +34,22 @@ def power_curvature(u: Array, k: Array, smoothing: float) -> Array:
 
 
 class PowerModel:
-    """power_gradient and 1/sqrt(power_curvature) (the QP's thrust scaling) with coefficients precomputed:
-    the same formulas as above in the fewest vector operations, for the per-sample hot path."""
+    """power_gradient and 1/sqrt(power_curvature) (the QP's thrust scaling), in plain floats for the
+    per-sample hot path (see effectiveness.Layout for why); the same formulas as above, tested against
+    them."""
 
     def __init__(self, k: Array, smoothing: float) -> None:
-        self._grad_coef = 1.5 * k
-        self._scale_coef = 1.0 / np.sqrt(0.75 * k)
-        self._sqrt_smoothing = float(np.sqrt(smoothing))
+        self._coef = [(1.5 * kk, 1.0 / math.sqrt(0.75 * kk)) for kk in np.asarray(k, float).tolist()]
+        self._sqrt_smoothing = math.sqrt(smoothing)
 
-    def gradient_and_scale(self, u: Array) -> tuple[Array, Array]:
-        r = np.sqrt(np.abs(u))
-        grad = np.copysign(r, u) * self._grad_coef
-        grad[r == 0.0] = 0.0  # copysign keeps -0.0; sign(0) = 0 in power_gradient
-        return grad, np.sqrt(np.maximum(r, self._sqrt_smoothing)) * self._scale_coef
+    def gradient_and_scale(self, u: list[float]) -> tuple[list[float], list[float]]:
+        sqrt, floor = math.sqrt, self._sqrt_smoothing
+        grad, scale = [], []
+        for ui, (g, c) in zip(u, self._coef, strict=True):
+            r = sqrt(abs(ui))
+            grad.append(math.copysign(r, ui) * g)
+            scale.append(sqrt(r if r > floor else floor) * c)
+        return grad, scale
 
 
 def singularity_penalty(det: float, rho: float, epsilon: float) -> float:
@@ -53,4 +58,9 @@ def singularity_penalty(det: float, rho: float, epsilon: float) -> float:
 
 def singularity_gradient(det: float, det_grad: Array, rho: float, epsilon: float) -> Array:
     """d/d(alpha) of rho/(eps + det(B B^T)), analytic (the paper used finite differences)."""
-    return (-rho / (epsilon + det) ** 2) * det_grad
+    return singularity_slope(det, rho, epsilon) * det_grad
+
+
+def singularity_slope(det: float, rho: float, epsilon: float) -> float:
+    """d/d(det) of rho/(eps + det): the chain-rule factor of singularity_gradient."""
+    return -rho / (epsilon + det) ** 2

@@ -15,83 +15,44 @@ silent or loose:
   the previous *sample*, and the rate bounds stay relative to it: iterations refine, they do not add rate.
 - The QP is scaled (x = S x~ with S = diag(1/sqrt(H))) so every backend sees H = I whatever the
   vessel's units; the slack keeps it always feasible.
+- The per-sample arithmetic is plain Python floats (see effectiveness.Layout); numpy arrays exist only
+  at the backend's interface.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .cost import PowerModel, singularity_gradient
-from .effectiveness import Columns, manipulability, manipulability_hessian, manipulability_of
+from .cost import PowerModel, singularity_slope
+from .effectiveness import Layout, Linearisation, manipulability, manipulability_hessian
 from .qp import QPBackend, QPProblem, QPSolution
 from .vessel import Vessel, Weights
 
 Array = NDArray[np.float64]
+
+ESCAPE_LOOKAHEAD = math.radians(10.0)  # how far ahead the escape compares candidate directions
 
 
 @dataclass
 class SampleBounds:
     """Absolute bounds on z = (u, alpha) for one sample: limits, rates and faults already intersected."""
 
-    lo: Array  # (2m,)
-    hi: Array  # (2m,)
-
-    @property
-    def m(self) -> int:
-        return self.lo.size // 2
-
-    @property
-    def u_lo(self) -> Array:
-        return self.lo[: self.m]
-
-    @property
-    def u_hi(self) -> Array:
-        return self.hi[: self.m]
-
-    @property
-    def a_lo(self) -> Array:
-        return self.lo[self.m :]
-
-    @property
-    def a_hi(self) -> Array:
-        return self.hi[self.m :]
-
-
-@dataclass
-class Linearisation:
-    """Everything evaluated at one alpha: B, dB/d(alpha), det(B B^T) and its gradient.
-
-    The allocator keeps the one at its current state, so a sample computes it once (the next sample's
-    linearisation point is this sample's solution) and the reported tau and det come from it.
-    """
-
-    alpha: Array
-    b: Array
-    db: Array
-    det: float
-    det_grad: Array
-    trace: float  # tr(B B^T); det <= (trace/3)^3 gives det its natural scale
-
-    @classmethod
-    def at(cls, columns: Columns, alpha: Array) -> Linearisation:
-        b, db = columns(alpha)
-        det, grad, trace = manipulability_of(b, db)
-        return cls(alpha, b, db, det, grad, trace)
+    lo: list[float]  # 2m
+    hi: list[float]  # 2m
+    contain_state: bool = False  # the previous sample's z is known to lie within [lo, hi]
 
 
 @dataclass
 class StepResult:
-    z: Array  # (u, alpha), inside the sample's bounds
+    z: list[float]  # (u, alpha), inside the sample's bounds
     qp: QPSolution
 
 
-ESCAPE_LOOKAHEAD = np.radians(10.0)  # how far ahead the escape compares candidate directions
-
-
-def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds) -> Array:
+def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds) -> list[float]:
     """Gradient of rho/(eps + det(B B^T)) at alpha_k, with an escape from exactly singular points.
 
     At a singular configuration that is a stationary point of det (e.g. all azimuths equal in the paper's
@@ -106,12 +67,17 @@ def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bound
     det, grad = lin.det, lin.det_grad
     scale = (lin.trace / 3.0) ** 3
     if det < 1e-9 * scale:
-        step = 0.5 * (bounds.a_hi - bounds.a_lo)
+        m = vessel.m
+        a_lo, a_hi = np.array(bounds.lo[m:]), np.array(bounds.hi[m:])
+        step = 0.5 * (a_hi - a_lo)
         if float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
-            direction = _escape_direction(vessel, lin.alpha, step > 0)
-            probe = np.clip(lin.alpha + step * direction, bounds.a_lo, bounds.a_hi)
-            det, grad = manipulability(probe, vessel.x, vessel.y)
-    return singularity_gradient(det, grad, weights.rho, weights.epsilon)
+            alpha = np.array(lin.alpha)
+            direction = _escape_direction(vessel, alpha, step > 0)
+            probe = np.clip(alpha + step * direction, a_lo, a_hi)
+            det, g = manipulability(probe, vessel.x, vessel.y)
+            grad = g.tolist()
+    slope = singularity_slope(det, weights.rho, weights.epsilon)
+    return [slope * gi for gi in grad]
 
 
 def _escape_direction(vessel: Vessel, alpha: Array, movable: NDArray[np.bool_]) -> Array:
@@ -143,71 +109,83 @@ def _escape_direction(vessel: Vessel, alpha: Array, movable: NDArray[np.bool_]) 
 class SqpStep:
     """One SQP iteration for one vessel: build QP (8)-(12) at (alpha_k, u_k), solve, recover.
 
-    Everything that depends only on the vessel and the weights is computed once (set_weights); the
-    per-sample work is a few dozen small vector operations into reused buffers, plus the solve.
+    Everything that depends only on the vessel and the weights is computed once (set_weights).
     """
 
     def __init__(self, vessel: Vessel, weights: Weights, backend: QPBackend) -> None:
         self.vessel = vessel
         self.backend = backend
-        self.columns = Columns(vessel.x, vessel.y)
-        m = vessel.m
-        n = 2 * m + 3
-        ones = np.ones(n)
+        self.layout = Layout(vessel.x, vessel.y)
+        self._m = m = vessel.m
+        ones = np.ones(2 * m + 3)
         ones.setflags(write=False)  # constant: backends may cache what they derive from it
-        self._s = np.empty(n)
-        self._a = np.zeros((3, n))
-        inf = np.full(n, np.inf)
-        self._problem = QPProblem(ones, np.zeros(n), self._a, np.zeros(3), lb=-inf, ub=inf.copy())
+        self._ones = ones
+        self._unidirectional = (vessel.u_min >= 0.0).tolist()
+        self._inf = [math.inf] * 3
+        self._minus_inf = [-math.inf] * 3
         self.set_weights(weights)
 
     def set_weights(self, weights: Weights) -> None:
-        m = self.vessel.m
-        self.weights = weights
-        self._power = PowerModel(self.vessel.k, weights.power_smoothing)
-        # Only unidirectional thrusters (u_min >= 0) have a side to turn towards; see build().
-        self._u_floor = np.where(self.vessel.u_min >= 0.0, weights.power_smoothing, -np.inf)
-        self._u_floor_on = bool(np.isfinite(self._u_floor).any())
-        self._two_omega = 2.0 * np.asarray(weights.omega, dtype=float)
+        self.weights = w = weights
+        self._power = PowerModel(self.vessel.k, w.power_smoothing)
+        self._two_omega = [2.0 * o for o in w.omega]
         # The azimuth and slack variables' scaling is constant: their curvatures 2 Omega and 2 Q are.
-        self._s[m : 2 * m] = 1.0 / np.sqrt(self._two_omega)
-        self._s[2 * m :] = 1.0 / np.sqrt(2.0 * np.asarray(weights.Q, dtype=float))
-        self._a[:, 2 * m :] = np.diag(self._s[2 * m :])
-
-    @property
-    def scaling(self) -> Array:
-        """S in x = S x~ for the problem last built."""
-        return self._s
+        self._s_alpha = [1.0 / math.sqrt(2.0 * o) for o in w.omega]
+        self._s_slack = [1.0 / math.sqrt(2.0 * q) for q in w.Q]
+        # Virtual thrust for idle unidirectional thrusters in (9) (module docstring).
+        self._u_floor = [w.power_smoothing if uni else -math.inf for uni in self._unidirectional]
 
     def build(
-        self, tau: Array, lin: Linearisation, z_k: Array, alpha_prev: Array, bounds: SampleBounds
-    ) -> QPProblem:
-        """The scaled QP at (u_k, alpha_k) = z_k (lin is evaluated at alpha_k)."""
-        v, w, m = self.vessel, self.weights, self.vessel.m
-        p = self._problem
-        s, f, a = self._s, p.f, self._a
+        self, tau: list[float], lin: Linearisation, z_k: list[float], alpha_prev: list[float], bounds: SampleBounds
+    ) -> tuple[QPProblem, list[float]]:
+        """The scaled QP at (u_k, alpha_k) = z_k (lin is evaluated at alpha_k), and its scaling S (x = S x~)."""
+        m, w = self._m, self.weights
         u_k = z_k[:m]
-        s_u, s_a, s_z = s[:m], s[m : 2 * m], s[: 2 * m]
-        grad_u, s_u[:] = self._power.gradient_and_scale(u_k)
-        f[:m] = grad_u * s_u
-        pen = penalty_gradient(v, w, lin, bounds) if w.rho else 0.0
-        f[m : 2 * m] = (self._two_omega * (lin.alpha - alpha_prev) + pen) * s_a
-        a[:, :m] = lin.b * s_u
-        # d(B u)/d(alpha), constraint (9), with idle thrusters linearised at a small virtual thrust (see
-        # the module docstring): at u = 0 the exact column is zero and an idle azimuth would never turn.
-        u_lin = np.maximum(u_k, self._u_floor) if self._u_floor_on else u_k
-        a[:, m : 2 * m] = lin.db * (u_lin * s_a)
-        p.b_eq = tau - lin.b @ u_k
-        p.lb[: 2 * m] = (bounds.lo - z_k) / s_z
-        p.ub[: 2 * m] = (bounds.hi - z_k) / s_z
-        return p
+        grad_u, s_u = self._power.gradient_and_scale(u_k)
+        s_a, s_q = self._s_alpha, self._s_slack
+        f = [g * s for g, s in zip(grad_u, s_u, strict=True)]
+        pen = penalty_gradient(self.vessel, w, lin, bounds) if w.rho else [0.0] * m
+        f += [
+            (tw * (a - ap) + p) * s
+            for tw, a, ap, p, s in zip(self._two_omega, lin.alpha, alpha_prev, pen, s_a, strict=True)
+        ]
+        f += [0.0, 0.0, 0.0]
+        # Rows of (9): B(alpha_k) du + d(B u)/d(alpha) dalpha + s = tau - B(alpha_k) u_k, with idle
+        # unidirectional thrusters at their virtual thrust in the second block (module docstring).
+        r0, r1, r2 = [], [], []
+        d0, d1, d2 = [], [], []
+        bu0 = bu1 = bu2 = 0.0
+        for (b0, b1, b2), (e0, e1, e2), ui, su, fl, sa in zip(
+            lin.b, lin.db, u_k, s_u, self._u_floor, s_a, strict=True
+        ):
+            r0.append(b0 * su)
+            r1.append(b1 * su)
+            r2.append(b2 * su)
+            wa = (ui if ui > fl else fl) * sa
+            d0.append(e0 * wa)
+            d1.append(e1 * wa)
+            d2.append(e2 * wa)
+            bu0 += b0 * ui
+            bu1 += b1 * ui
+            bu2 += b2 * ui
+        q0, q1, q2 = s_q
+        rows = [r0 + d0 + [q0, 0.0, 0.0], r1 + d1 + [0.0, q1, 0.0], r2 + d2 + [0.0, 0.0, q2]]
+        b_eq = [tau[0] - bu0, tau[1] - bu1, tau[2] - bu2]
+        scaling = s_u + s_a + s_q
+        lb = [(lo - z) / s for lo, z, s in zip(bounds.lo, z_k, scaling, strict=False)] + self._minus_inf
+        ub = [(hi - z) / s for hi, z, s in zip(bounds.hi, z_k, scaling, strict=False)] + self._inf
+        problem = QPProblem(
+            h=self._ones, f=np.array(f), a_eq=np.array(rows), b_eq=np.array(b_eq), lb=np.array(lb), ub=np.array(ub)
+        )
+        return problem, scaling
 
     def __call__(
-        self, tau: Array, lin: Linearisation, z_k: Array, alpha_prev: Array, bounds: SampleBounds
+        self, tau: list[float], lin: Linearisation, z_k: list[float], alpha_prev: list[float], bounds: SampleBounds
     ) -> StepResult:
         """Build, solve, recover. On a failed solve it returns the linearisation point (inside bounds)."""
-        sol = self.backend.solve(self.build(tau, lin, z_k, alpha_prev, bounds))
-        n = z_k.size
-        z = z_k + sol.x[:n] * self._s[:n] if sol.ok else z_k
+        problem, scaling = self.build(tau, lin, z_k, alpha_prev, bounds)
+        sol = self.backend.solve(problem)
+        z = [zi + xi * si for zi, xi, si in zip(z_k, sol.x.tolist(), scaling, strict=False)] if sol.ok else z_k
         # The one place every limit is enforced: whatever the solver's tolerance, the result is inside.
-        return StepResult(z=np.minimum(np.maximum(z, bounds.lo), bounds.hi), qp=sol)
+        z = [lo if zi < lo else hi if zi > hi else zi for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=True)]
+        return StepResult(z=z, qp=sol)

@@ -36,6 +36,6 @@ class DaqpBackend:
         bu = np.concatenate([problem.ub, problem.b_eq])
         bl = np.concatenate([problem.lb, problem.b_eq])
         x, _fval, exitflag, info = daqp.solve(self._hess, problem.f, problem.a_eq, bu, bl, self._sense)
-        # One sum is non-finite iff any entry is: cheaper than isfinite().all() on the hot path.
-        ok = exitflag == 1 and math.isfinite(x.sum())
+        # One sum is non-finite iff any entry is (a Python sum: cheaper than numpy's for a few entries).
+        ok = exitflag == 1 and math.isfinite(sum(x.tolist()))
         return QPSolution(x, ok, _EXIT.get(exitflag, f"exitflag {exitflag}"), info["iterations"])
