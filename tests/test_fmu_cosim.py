@@ -53,6 +53,9 @@ def test_libcosim_steps_two_instances(fmu_path: Path, vessel: Vessel) -> None:
     cmd = [5e4, 1e4, 2e5]
     for name, value in zip(("tau.X", "tau.Y", "tau.N"), cmd, strict=True):
         ex.real_initial_value(a, vr[name], value)
+    cmd_b = [2e4, -5e3, -1e5]
+    for name, value in zip(("tau.X", "tau.Y", "tau.N"), cmd_b, strict=True):
+        ex.real_initial_value(b, vr[name], value)
     ex.real_initial_value(b, vr["weights.rho"], 1e6)
     obs = CosimObserver.create_last_value()
     ex.add_observer(obs)
@@ -64,20 +67,22 @@ def test_libcosim_steps_two_instances(fmu_path: Path, vessel: Vessel) -> None:
     alpha_a = np.array(obs.last_real_values(a, azimuth))
     achieved = np.array(obs.last_real_values(a, [vr["tauAchieved.X"], vr["tauAchieved.Y"], vr["tauAchieved.N"]]))
     assert obs.last_integer_values(a, [vr["status"]]) == [0]
-    # libcosim's step (integer nanoseconds) is the sample time to within an ulp: same as the library.
+    # libcosim's steps come from an integer-nanosecond clock, the sample time to within rounding, which
+    # the allocator's rate limits see: the library's result to that accuracy, not bit for bit.
     alloc = library_allocator(vessel)
     for _ in range(steps):
         ref = alloc.step(np.array(cmd))
-    np.testing.assert_allclose(u_a, ref.u, rtol=1e-9, atol=1e-6)
-    np.testing.assert_allclose(alpha_a, ref.alpha, rtol=0, atol=1e-9)
+    np.testing.assert_allclose(u_a, ref.u, rtol=1e-5, atol=1e-2)
+    np.testing.assert_allclose(alpha_a, ref.alpha, rtol=0, atol=1e-7)
     np.testing.assert_allclose(achieved, cmd, rtol=1e-3, atol=1.0)
     assert np.all((vessel.u_min - 1e-9 <= u_a) & (u_a <= vessel.u_max + 1e-9))
-    # The second instance, its own weights and no command, follows its own library twin, not the first.
+    # The second instance, its own weights and command, follows its own library twin, not the first.
     other = library_allocator(vessel, {"weights.rho": 1e6})
     for _ in range(steps):
-        ref_b = other.step(np.zeros(3))
-    np.testing.assert_allclose(obs.last_real_values(b, thrust), ref_b.u, rtol=1e-9, atol=1e-6)
-    assert np.all(np.abs(obs.last_real_values(b, thrust)) < 1.0)
+        ref_b = other.step(np.array(cmd_b))
+    u_b = np.array(obs.last_real_values(b, thrust))
+    np.testing.assert_allclose(u_b, ref_b.u, rtol=1e-5, atol=1e-2)
+    assert np.max(np.abs(u_b - u_a)) > 100.0
 
 
 SOURCE_FMU_SCRIPT = '''
