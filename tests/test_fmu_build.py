@@ -218,3 +218,19 @@ def test_pythonfmus_own_builder_accepts_the_adapter(tmp_path: Path, vessel: Vess
     a, b = run_fmu(fmu, t, tau), run_library(vessel, t, tau)
     for key in a:
         np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_osp_typed_groups_carry_their_quantity(fmu_path: Path) -> None:
+    md = fmpy.read_model_description(str(fmu_path))
+    units = {v.name: v.unit for v in md.modelVariables}
+    root = ET.parse(fmu_path.parent / f"{md.modelName}_OspModelDescription.xml").getroot()
+    vg = root.find(f"{{{OSP_NS}}}VariableGroups")
+    assert vg is not None
+    expected = {"Force": "N", "Torque": "N.m", "AngularDisplacement": "rad"}
+    kinds = set()
+    for g in vg:
+        kind = g.tag.split("}")[1]
+        if kind in expected:
+            kinds.add(kind)
+            assert {units[v.get("ref", "")] for v in g} == {expected[kind]}, g.get("name")
+    assert kinds == set(expected)

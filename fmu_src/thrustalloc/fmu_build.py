@@ -189,6 +189,12 @@ def osp_model_description(vessel: Vessel) -> bytes:
         group("Generic", f"thruster_{i + 1}_command", [p + "thrust", p + "azimuth"])
     group("Generic", "thruster_faults", [f"thruster[{i + 1}].fault" for i in range(m)])
     group("Generic", "force_achieved", ["tauAchieved.X", "tauAchieved.Y", "tauAchieved.N"])
+    # The same signals in OSP-IS's typed groups, for peers that declare Force/Torque/angle groups.
+    group("Force", "force_command_surge_sway", ["tau.X", "tau.Y"])
+    group("Torque", "force_command_yaw", ["tau.N"])
+    for i in range(m):
+        group("Force", f"thruster_{i + 1}_thrust", [f"thruster[{i + 1}].thrust"])
+        group("AngularDisplacement", f"thruster_{i + 1}_azimuth", [f"thruster[{i + 1}].azimuth"])
     ET.indent(root)
     return ET.tostring(root, encoding="utf-8", xml_declaration=True) + b"\n"
 
