@@ -149,6 +149,20 @@ def test_cli_builds_and_prints_the_path(tmp_path: Path) -> None:
     assert printed == tmp_path / PAPER_FMU and printed.is_file()
 
 
+def test_cli_all_builds_one_fmu_per_vessel_file(tmp_path: Path) -> None:
+    import argparse
+
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args(["--all", "-o", str(tmp_path)])
+    buf = io.StringIO()
+    with redirect_stdout(buf):
+        assert args.run(args) == 0
+    printed = [Path(line) for line in buf.getvalue().split()]
+    assert len(printed) == len(list((MODELS_DIR / "vessels").glob("*.toml")))
+    assert all(p.is_file() and p.parent == tmp_path for p in printed)
+
+
 def test_console_command(tmp_path: Path) -> None:
     """`thrustalloc build-fmu VESSEL -o DIR` through the real console entry point."""
     import subprocess

@@ -21,7 +21,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from .fmu_slave import VESSEL_RESOURCE, Var, interface, model_name
-from .vessel import Vessel, load_vessel, vessel_path
+from .vessel import MODELS_DIR, Vessel, load_vessel, vessel_path
 
 ENTRY_MODULE = "thrustalloc_fmu"  # unique: pythonfmu FMUs share one interpreter's sys.modules
 OSP_NS = "https://open-simulation-platform.com/OspModelDescription/1.0.0"
@@ -314,12 +314,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("vessel_file", nargs="?", default=None,
                         help="vessel TOML file or name in models/vessels (default: the paper's vessel)")
     parser.add_argument("-o", "--output", default=".", help="output directory (default: current)")
+    parser.add_argument("--all", action="store_true", help="one FMU per vessel file in models/vessels")
     parser.set_defaults(run=_run)
 
 
 def _run(args: argparse.Namespace) -> int:
-    result = build_fmu(args.vessel_file, args.output)
-    print(result.fmu)
+    if args.all and args.vessel_file:
+        raise SystemExit("build-fmu: give a vessel file or --all, not both")
+    files = sorted((MODELS_DIR / "vessels").glob("*.toml")) if args.all else [args.vessel_file]
+    for f in files:
+        print(build_fmu(f, args.output).fmu)
     return 0
 
 
