@@ -9,27 +9,7 @@ import pytest
 from thrustalloc import Allocator, load_vessel
 from thrustalloc.bench import commands, reference_solution
 from thrustalloc.effectiveness import effectiveness
-from thrustalloc.qp import BACKENDS, QPProblem, make_backend
-
-
-def kkt_residual(p: QPProblem, x: np.ndarray) -> dict[str, float]:
-    """Largest violation of each KKT condition of min 1/2 x'Hx + f'x, A x = b, lb <= x <= ub."""
-    n = x.size
-    tol = 1e-7 * max(1.0, float(np.abs(x).max()))
-    at_lo = x <= p.lb + tol
-    at_hi = x >= p.ub - tol
-    free = ~(at_lo | at_hi)
-    grad = p.h * x + p.f
-    # Multipliers of the equality rows from the free variables (least squares), then bound multipliers.
-    lam, *_ = np.linalg.lstsq(p.a_eq[:, free].T, grad[free], rcond=None)
-    mu = grad - p.a_eq.T @ lam  # = multiplier of the active bound (>= 0 at lb, <= 0 at ub)
-    return {
-        "primal_eq": float(np.abs(p.a_eq @ x - p.b_eq).max()),
-        "primal_bounds": float(max(np.max(p.lb - x), np.max(x - p.ub), 0.0)),
-        "stationarity": float(np.abs(mu[free]).max()) if free.any() else 0.0,
-        "dual_sign": float(max(np.max(-mu[at_lo & ~at_hi], initial=0.0), np.max(mu[at_hi & ~at_lo], initial=0.0))),
-        "scale": float(max(1.0, np.abs(grad).max(), n)),
-    }
+from thrustalloc.qp import BACKENDS, QPProblem, kkt_residuals, make_backend
 
 
 def sampled_qps(n_samples: int = 400, every: int = 25) -> list[QPProblem]:
@@ -54,11 +34,20 @@ def test_backend_solutions_satisfy_kkt(backend: str) -> None:
     for p in QPS:
         sol = solver.solve(p)
         assert sol.ok, sol.status
-        r = kkt_residual(p, sol.x)
+        r = kkt_residuals(p, sol.x)
         assert r["primal_eq"] < 1e-6, r
         assert r["primal_bounds"] < 1e-6, r
-        assert r["stationarity"] < 1e-5 * r["scale"], r
-        assert r["dual_sign"] < 1e-5 * r["scale"], r
+        assert r["stationarity"] < 1e-6, r
+        assert r["dual_sign"] < 1e-6, r
+
+
+def test_kkt_residuals_detect_a_wrong_solution() -> None:
+    p = QPS[0]
+    x = make_backend("daqp").solve(p).x
+    wrong = x.copy()
+    wrong[0] += 0.1 * max(1.0, abs(wrong[0]))
+    r = kkt_residuals(p, wrong)
+    assert r["primal_eq"] > 1e-3 or r["stationarity"] > 1e-3
 
 
 @pytest.mark.parametrize("backend", BACKENDS)

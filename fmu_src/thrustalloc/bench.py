@@ -19,7 +19,7 @@ from scipy.optimize import minimize
 
 from .allocator import Allocator, Status
 from .baselines import NonlinearProgram, PseudoInverse, criterion, ring_vessel
-from .qp import BACKENDS, QPBackend, QPProblem, QPSolution
+from .qp import BACKENDS, QPBackend, QPProblem, QPSolution, kkt_residuals
 from .scenario import load_scenario
 from .vessel import Vessel, load_vessel
 
@@ -77,7 +77,7 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
     recorder = _Recording(alloc.backend)
     alloc._sqp.backend = recorder  # noqa: SLF001 - the benchmark looks inside on purpose
     times: list[float] = []
-    sol_err = 0.0  # max |dalpha - dalpha_ref| [deg] on samples the solver reported solved
+    kkt = 0.0  # largest KKT residual (relative) of the raw solution, on samples the solver reported solved
     rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
     fallbacks = 0  # samples where the solver failed and the allocator held its previous command
     m = vessel.m
@@ -91,15 +91,15 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
         fallbacks += bool(r.status & Status.SOLVER_FALLBACK)
         if recorder.record and recorder.last is not None and recorder.last[1].ok:
             p, sol = recorder.last
-            ref = reference_solution(p)
-            dalpha, dalpha_ref = (sol.x * s)[m : 2 * m], (ref * s)[m : 2 * m]
-            sol_err = max(sol_err, float(np.degrees(np.abs(dalpha - dalpha_ref)).max()))
+            res = kkt_residuals(p, sol.x)
+            eq = res["primal_eq"] / max(1.0, float(np.abs(p.b_eq).max()))
+            kkt = max(kkt, res["stationarity"], res["dual_sign"], eq)
             over = np.maximum((sol.x - p.ub)[m : 2 * m], (p.lb - sol.x)[m : 2 * m]) * s[m : 2 * m]
             rate_violation_deg = max(rate_violation_deg, float(np.degrees(over.max())))
     return {
         **_stats(times[len(times) // 10 :]),
         "solver_failures_percent": 100.0 * fallbacks / len(tau),
-        "azimuth_error_vs_reference_deg": sol_err,
+        "kkt_residual": kkt,
         "raw_rate_bound_violation_deg": max(rate_violation_deg, 0.0),
     }
 
@@ -171,16 +171,17 @@ def run(ms: list[int], n: int, n_nlp: int, with_fmu: bool) -> dict[str, Any]:
 def table(res: dict[str, Any]) -> str:
     lines = [
         "One allocation sample (linearise + build + solve + recover), wall time; accuracy of the raw QP",
-        "solution against an independent high-accuracy solve (SLSQP, ftol 1e-15) of the same QP.",
+        "solution (before the recovery step) as its largest relative KKT residual, and how far it leaves the",
+        "azimuth-rate bound.",
         "",
-        "| m | backend | median [us] | p99 [us] | azimuth error vs reference [deg] | raw rate-bound violation [deg] "
+        "| m | backend | median [us] | p99 [us] | KKT residual | raw rate-bound violation [deg] "
         "| solver failures (held) |",
         "|---|---|---|---|---|---|---|",
     ]
     for m, per in res["allocation"].items():
         for b, r in per.items():
             lines.append(f"| {m} | {b} | {r['median_us']:.1f} | {r['p99_us']:.1f} | "
-                         f"{r['azimuth_error_vs_reference_deg']:.2e} | {r['raw_rate_bound_violation_deg']:.2e} | "
+                         f"{r['kkt_residual']:.1e} | {r['raw_rate_bound_violation_deg']:.1e} | "
                          f"{r['solver_failures_percent']:.1f} % |")
     lines += [
         "",

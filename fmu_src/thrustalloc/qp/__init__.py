@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from .base import QPBackend, QPProblem, QPSolution
+from .base import QPBackend, QPProblem, QPSolution, kkt_residuals
 
 BACKENDS = ("daqp", "osqp")
 DEFAULT_BACKEND = "daqp"  # chosen by `thrustalloc bench`: exact and fastest (README table)
@@ -21,4 +21,4 @@ def make_backend(name: str) -> QPBackend:
     raise ValueError(f"unknown QP backend {name!r}; choose one of {', '.join(BACKENDS)}")
 
 
-__all__ = ["BACKENDS", "DEFAULT_BACKEND", "QPBackend", "QPProblem", "QPSolution", "make_backend"]
+__all__ = ["BACKENDS", "DEFAULT_BACKEND", "QPBackend", "QPProblem", "QPSolution", "kkt_residuals", "make_backend"]

@@ -37,3 +37,26 @@ class QPBackend(Protocol):
     name: str
 
     def solve(self, problem: QPProblem) -> QPSolution: ...
+
+
+def kkt_residuals(p: QPProblem, x: Array) -> dict[str, float]:
+    """Largest violation of each KKT condition at x, the stationarity ones relative to the gradient's size.
+
+    Solver-independent accuracy: multipliers of the equality rows are fitted on the free variables, the
+    rest of the gradient must then be a multiplier of the right sign on an active bound.
+    """
+    tol = 1e-7 * max(1.0, float(np.abs(x).max()))
+    at_lo = x <= p.lb + tol
+    at_hi = x >= p.ub - tol
+    free = ~(at_lo | at_hi)
+    grad = p.h * x + p.f
+    lam, *_ = np.linalg.lstsq(p.a_eq[:, free].T, grad[free], rcond=None)
+    mu = grad - p.a_eq.T @ lam  # multiplier of the active bound: >= 0 at lb, <= 0 at ub
+    scale = max(1.0, float(np.abs(grad).max()))
+    return {
+        "primal_eq": float(np.abs(p.a_eq @ x - p.b_eq).max()),
+        "primal_bounds": float(max(np.max(p.lb - x), np.max(x - p.ub), 0.0)),
+        "stationarity": float(np.abs(mu[free]).max()) / scale if free.any() else 0.0,
+        "dual_sign": max(float(np.max(-mu[at_lo & ~at_hi], initial=0.0)),
+                         float(np.max(mu[at_hi & ~at_lo], initial=0.0))) / scale,
+    }
