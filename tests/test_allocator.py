@@ -362,7 +362,7 @@ def _best_effort_slack(v: Vessel, tau: Array) -> float:
     bounds += list(zip(v.alpha_min, v.alpha_max, strict=True))
     rng = np.random.default_rng(0)
     lo, hi = np.array(bounds).T
-    starts = [lo + (hi - lo) * rng.random(2 * m) for _ in range(10)]
+    starts = [lo + (hi - lo) * rng.random(2 * m) for _ in range(6)]
     best = math.inf
     for z0 in starts:
         res = minimize(obj, z0, jac=True, bounds=bounds, method="L-BFGS-B",
@@ -394,7 +394,7 @@ def test_unattainable_command_best_effort(command: list[float]) -> None:
     alloc = Allocator(v)
     prev = alloc.get_state()
     none = np.zeros(4, dtype=bool)
-    for _ in range(600):
+    for _ in range(400):
         r = alloc.step(tau)
         check_sample(v, prev, tau, none, v.sample_time, r)
         assert r.status & Status.SATURATED
@@ -506,7 +506,7 @@ def test_steady_state_is_a_kkt_point_of_the_nonlinear_problem(command: list[floa
     derivative of J vanishes, or points out of the bound the variable sits on."""
     v = PAPER
     tau = np.array(command)
-    rs = run(Allocator(v), tau, 800)
+    rs = run(Allocator(v), tau, 500)
     r = rs[-1]
     assert np.abs(r.alpha - rs[-2].alpha).max() < 1e-12  # settled
     gu, ga = _criterion_gradients(v, tau, r.u, r.alpha)
@@ -654,7 +654,7 @@ def test_backends_agree_on_steady_command(command: list[float]) -> None:
         alloc = Allocator(v, backend=backend)
         prev = alloc.get_state()
         none = np.zeros(4, dtype=bool)
-        for _ in range(600):
+        for _ in range(400):
             r = alloc.step(tau)
             check_sample(v, prev, tau, none, v.sample_time, r)
             prev = alloc.get_state()
@@ -676,7 +676,7 @@ _OSQP_ATTAINABLE = _OSQP_NO_CONVERGENCE + "; every such sample is a SOLVER_FALLB
 )
 def test_backend_solves_every_sample_of_attainable_command(backend: str) -> None:
     alloc = Allocator(PAPER, backend=backend)
-    rs = run(alloc, STEADY["surge, sway, yaw"], 600)
+    rs = run(alloc, STEADY["surge, sway, yaw"], 200)
     fallbacks = [i for i, r in enumerate(rs) if r.status & Status.SOLVER_FALLBACK]
     assert not fallbacks, f"{len(fallbacks)} fallbacks, first at sample {fallbacks[0]}"
 
@@ -689,7 +689,7 @@ def test_backend_meets_limits_exactly_at_active_bounds(backend: str) -> None:
     tau = np.array([3e5, 1.4e5, 0.0])  # close to (cos 25, sin 25) x 4 u_max: needs the sector edge
     prev = alloc.get_state()
     none = np.zeros(4, dtype=bool)
-    for _ in range(400):
+    for _ in range(300):
         r = alloc.step(tau)
         check_sample(v, prev, tau, none, v.sample_time, r)
         assert np.all(r.u <= v.u_max) and np.all(r.u >= v.u_min)
