@@ -7,7 +7,9 @@ controller at the sample rate and reads the setpoints back. Two latencies are re
 - gateway: from the tau frame's kernel receive timestamp in the gateway to the return of the last
   setpoint's send() (the gateway measures it and reports it in GatewayTiming.LatencyUs);
 - end to end: from this process's send() of tau to the kernel receive timestamp of the last setpoint
-  here (adds the bus transport both ways).
+  here (adds the bus transport both ways). Frames are paired exactly: GatewayTiming.TauCounter names
+  the tau a cycle served. On a loaded machine the gateway's own figure can exceed the end-to-end one:
+  its send() wakes the receiver, which may preempt it before it reads the clock.
 
 CPU is the gateway process's user+system time over the measuring window, in % of one core.
 """
@@ -100,6 +102,9 @@ def bench_one(
         proc = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         try:
             res = _measure(bus, codec, proc.pid, T, duration, warmup, last_sp)
+        except TimeoutError:
+            proc.kill()
+            raise RuntimeError(f"gateway did not come up: {' '.join(cmd)}\n{proc.communicate()[1][-3000:]}") from None
         finally:
             proc.terminate()
             try:
@@ -130,7 +135,8 @@ def _measure(
     t_end = t_measure + duration
     cpu0 = wall0 = None
     k = 0
-    sent_wall: float | None = None
+    sent: dict[int, float] = {}  # alive counter -> wall time just before send(), for the measured frames
+    last_sp_ts = math.nan  # receive timestamp of the newest last-thruster setpoint
     next_send = time.monotonic()
     while True:
         now = time.monotonic()
@@ -143,9 +149,13 @@ def _measure(
             # A slowly varying command, on the DBC's grid, so every cycle does real allocation work.
             x = round(60000 + 30000 * math.sin(0.7 * k * T), -2)
             n = round(80000 * math.sin(0.3 * k * T), -3)
+            counter = peer.tau_counter
             t_send = time.time()
             peer.send_tau(x, 0.0, n)
-            sent_wall = t_send if measuring else None
+            if measuring:
+                sent[counter] = t_send
+            else:
+                sent.pop(counter, None)
             k += 1
             next_send += T
             if next_send < now:  # fell behind: do not burst
@@ -155,11 +165,14 @@ def _measure(
         if msg is None:
             continue
         name = peer.absorb(msg)
-        if msg.arbitration_id == last_sp and sent_wall is not None:
-            e2e.append(float(msg.timestamp) - sent_wall)
-            sent_wall = None
-        elif name == "GatewayTiming" and measuring and peer.snap.timing.get("LatencyUs", 0) > 0:
-            internal.append(peer.snap.timing["LatencyUs"] * 1e-6)
+        if msg.arbitration_id == last_sp:
+            last_sp_ts = float(msg.timestamp)
+        elif name == "GatewayTiming" and peer.snap.timing.get("LatencyUs", 0) > 0:
+            # The cycle that served a new tau: its setpoints came just before, its counter says which tau.
+            t0 = sent.pop(int(peer.snap.timing["TauCounter"]), None)
+            if t0 is not None:
+                internal.append(peer.snap.timing["LatencyUs"] * 1e-6)
+                e2e.append(last_sp_ts - t0)
         elif name == "GatewayStatus" and measuring:
             status_missed.append(peer.snap.status["MissedDeadlines"])
     cpu = (_cpu_seconds(pid) - cpu0) / (time.monotonic() - wall0) * 100 if cpu0 is not None and wall0 else math.nan
@@ -208,6 +221,7 @@ def run(args: argparse.Namespace) -> int:
         "target": {
             "p99_ms_at_100Hz": TARGET_P99_MS,
             "met": bool(tau100) and tau100[0]["gateway_latency"]["p99_ms"] <= TARGET_P99_MS,
+            "met_end_to_end": bool(tau100) and tau100[0]["end_to_end_latency"]["p99_ms"] <= TARGET_P99_MS,
         },
         "results": results,
     }

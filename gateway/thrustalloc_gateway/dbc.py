@@ -131,11 +131,13 @@ def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None) -> str:
             "GW",
             _e2e("Timing", "DP")
             + [
+                _sig("TauCounter", 12, 4, False, 1, 0, 15, "", "DP"),
                 _sig("LatencyUs", 16, 16, False, 1, 0, 65535, "us", "DP"),
                 _sig("CycleUs", 32, 16, False, 1, 0, 65535, "us", "DP"),
                 _sig("TauAgeMs", 48, 16, False, 1, 0, 65535, "ms", "DP"),
             ],
-            "Latency: tau frame receipt to last setpoint sent (0 if the cycle ran on its deadline).",
+            "Latency: tau frame receipt to last setpoint sent (0 if no new tau); TauCounter: alive counter "
+            "of the newest tau used.",
         )
     )
     for i in range(1, n_thrusters + 1):

@@ -132,6 +132,7 @@ class Gateway:
         self.m = m
         self.stats = Stats()
         self.tau = np.zeros(3)
+        self.tau_counter = 0  # alive counter of the newest accepted tau (reported in GatewayTiming)
         self.tau_watch = Watchdog(cfg.tau_timeout_cycles * self.T)
         fb_timeout = cfg.feedback_timeout_cycles * self.T
         self.fb_watch = [Watchdog(fb_timeout) for _ in range(m)]
@@ -141,6 +142,7 @@ class Gateway:
         self.tx_counter: dict[int, int] = {}
         self.state = STATE_INIT
         self._pending_rx_wall: float | None = None  # receipt time of the newest tau not yet served
+        self._handled_wall = 0.0
         self._recovered = False  # report BUS_RECOVERED on the first running cycle after a recovery
         self._reopened = False  # bus reopened, no frame sent yet
         self._stop = False
@@ -173,11 +175,13 @@ class Gateway:
         if res.frame_id == self.codec.tau.frame_id:
             v = res.values
             self.tau = np.array([v["X"], v["Y"], v["N"]])
+            self.tau_counter = res.counter
             self.tau_watch.feed(now)
             wall = time.time()
             ts = float(msg.timestamp or 0.0)
             # Kernel receive timestamps are wall clock; an interface without them gets ours.
             self._pending_rx_wall = ts if 0.0 < wall - ts < 1.0 else wall
+            self._handled_wall = wall
             return True
         _, i = self.codec.rx[res.frame_id]
         self.faults[i] = bool(res.values["Fault"])
@@ -218,6 +222,13 @@ class Gateway:
         t_sent = time.time()
         if self._pending_rx_wall is not None:
             lat = max(0.0, t_sent - self._pending_rx_wall)
+            if log.isEnabledFor(logging.DEBUG):
+                log.debug(
+                    "latency %.3f ms: rx->handled %.3f ms, handled->sent %.3f ms",
+                    lat * 1e3,
+                    (self._handled_wall - self._pending_rx_wall) * 1e3,
+                    (t_sent - self._handled_wall) * 1e3,
+                )
             self.last_latency_us = int(lat * 1e6)
             if self.record_latencies:
                 self.latencies.append(lat)
@@ -309,6 +320,7 @@ class Gateway:
         self._send(
             c.timing,
             {
+                "TauCounter": self.tau_counter,
                 "LatencyUs": min(self.last_latency_us, 65535),
                 "CycleUs": min(int((self.clock() - scheduled) * 1e6), 65535) if self.clock() >= scheduled else 0,
                 "TauAgeMs": min(int(age * 1000), 65535) if math.isfinite(age) else 65535,
