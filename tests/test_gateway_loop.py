@@ -51,7 +51,12 @@ class Rig:
     def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> None:
         for _ in range(max_cycles):
             self.drive(tau, 1)
-            if not int(self.peer.snap.status["AllocStatus"]) & 1:  # Status.SATURATED
+            s = self.peer.snap
+            # not SATURATED, and the reported slack within one bit (the allocator's own threshold,
+            # 1e-3 of the vessel's range, is coarser than the DBC)
+            if not int(s.status["AllocStatus"]) & 1 and all(
+                abs(s.slack[n]) <= self.peer.codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")
+            ):
                 return
         raise AssertionError(f"{tau} not attained in {max_cycles} cycles: {self.peer.snap.status}")
 
@@ -87,7 +92,9 @@ def assert_tracks(rig: Rig, tau: tuple[float, float, float]) -> None:
     assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
     assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
     got = achieved_tau(u, a, v.x, v.y)
-    tol = quantisation_bound(rig.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])  # + allocator's own
+    slack_res = np.array([rig.peer.codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")])
+    # + the allocator's own, + half a bit of the slack it reports
+    tol = quantisation_bound(rig.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0]) + slack_res / 2
     assert np.all(np.abs(got - np.array(tau)) <= tol), (got, tau, tol)
 
 
