@@ -253,3 +253,14 @@ def test_feedback_timeout_faults_a_silent_thruster() -> None:
             rig.drive(tau, 1)
         u, _ = rig.peer.thrusts_azimuths()
         assert u[0] == 0 and np.all(u[1:] >= 0) and u[1:].sum() > 0
+
+
+def test_bus_off_error_frame_reopens_the_bus(rig: Rig) -> None:
+    tau = (50000.0, 0.0, 0.0)
+    rig.drive(tau, 3)
+    # linux/can/error.h: CAN_ERR_FLAG | CAN_ERR_BUSOFF
+    rig.peer.bus.send(can.Message(arbitration_id=0x20000040, is_error_frame=True, data=bytes(8)))
+    rig.peer.pump(0.5)
+    assert rig.gw.stats.rejected["error_frame"] == 1 and rig.gw.stats.bus_failures == 1
+    rig.drive(tau, 6)
+    assert rig.gw.stats.bus_recoveries == 1 and rig.peer.snap.status["State"] == STATE_RUNNING
