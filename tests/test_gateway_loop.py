@@ -264,3 +264,25 @@ def test_bus_off_error_frame_reopens_the_bus(rig: Rig) -> None:
     assert rig.gw.stats.rejected["error_frame"] == 1 and rig.gw.stats.bus_failures == 1
     rig.drive(tau, 6)
     assert rig.gw.stats.bus_recoveries == 1 and rig.peer.snap.status["State"] == STATE_RUNNING
+
+
+class _Failing(_Wild):
+    """A stepper that works, then raises (what fmpy does when doStep returns fmi2Error)."""
+
+    def step(self, tau: np.ndarray, faults: np.ndarray) -> StepResult:
+        self.k += 1
+        if self.k > 3:
+            raise RuntimeError("fmi2DoStep failed with status 3 (error)")
+        return StepResult(np.full(4, 25000.0), np.full(4, 0.01), 0, 1, 1.0, 1.0, np.zeros(3))
+
+
+def test_allocator_failure_is_a_permanent_safe_state_not_a_crash() -> None:
+    from thrustalloc_gateway.gateway import STATE_FMU_ERROR
+
+    for rig in _start(stepper=_Failing(load_vessel())):
+        rig.drive((100000.0, 0.0, 0.0), 8)
+        assert rig.thread.is_alive()
+        assert rig.peer.snap.status["State"] == STATE_FMU_ERROR
+        u, a = rig.peer.thrusts_azimuths()
+        assert np.all(u == 0) and np.allclose(a, 0.01)  # azimuth held where it was
+        assert all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(4))

@@ -27,6 +27,7 @@ STATE_CHOICES = {
     2: "SAFE_TIMEOUT",  # tau older than the timeout: zero thrust, azimuth held
     3: "BUS_RECOVERED",  # first cycle after the bus came back
     4: "STOPPING",  # shutdown: final zero-thrust setpoints
+    5: "FMU_ERROR",  # the allocator step failed: safe state until restart
 }
 
 

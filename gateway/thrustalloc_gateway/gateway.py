@@ -31,13 +31,13 @@ from . import dbc as proto
 from .bus import BusLink, describe, is_bus_down
 from .codec import Codec, Decoded, Reason, Rejected
 from .config import GatewayConfig
-from .stepper import Stepper
+from .stepper import Stepper, StepResult
 from .watchdog import Watchdog
 
 log = logging.getLogger("thrustalloc_gateway")
 
 CAN_ERR_BUSOFF = 0x40  # linux/can/error.h: bus off, in the error frame's ID
-STATE_INIT, STATE_RUNNING, STATE_SAFE_TIMEOUT, STATE_BUS_RECOVERED, STATE_STOPPING = range(5)
+STATE_INIT, STATE_RUNNING, STATE_SAFE_TIMEOUT, STATE_BUS_RECOVERED, STATE_STOPPING, STATE_FMU_ERROR = range(6)
 # A setpoint differing from the allocator's by less than this (relative to the range) is not a clamp.
 CLAMP_TOLERANCE = 1e-9
 # Interfaces that deliver a node's own transmissions back to it (udp_multicast loops multicast back).
@@ -146,6 +146,7 @@ class Gateway:
         self._recovered = False  # report BUS_RECOVERED on the first running cycle after a recovery
         self._reopened = False  # bus reopened, no frame sent yet
         self._stop = False
+        self.stepper_failed: str | None = None
         self.last_latency_us = 0
         self.latencies: list[float] = []  # s, tau receipt -> last setpoint sent, per tau-served cycle
         self.record_latencies = False
@@ -204,11 +205,14 @@ class Gateway:
                     faults[i] = True
                     if w.ever_fed and w.just_expired(now):
                         self.codec.reset_counter(self.codec.feedback[i].frame_id)
-        if fresh:
-            res = self.stepper.step(self.tau, faults)
+        res = self._step(fresh, faults)
+        if self.stepper_failed is not None:
+            fresh = False
+            st.safe_cycles += 1
+            self.state = STATE_STOPPING if final else STATE_FMU_ERROR
+        elif fresh:
             self.state = STATE_BUS_RECOVERED if self._recovered else STATE_RUNNING
         else:
-            res = self.stepper.step(np.zeros(3), np.ones(self.m, dtype=bool))
             st.safe_cycles += 1
             self.state = STATE_STOPPING if final else (STATE_SAFE_TIMEOUT if self.tau_watch.ever_fed else STATE_INIT)
         u, alpha = self._last_line(res.u, res.alpha, active=fresh)
@@ -250,6 +254,22 @@ class Gateway:
         # The cycle counts as late when its setpoints left more than one period after it was due.
         if self.clock() - scheduled > self.T:
             st.missed_deadlines += 1
+
+    def _step(self, fresh: bool, faults: NDArray[np.bool_]) -> StepResult:
+        """Step the allocator (all faulted, tau = 0 in the safe state). If it ever fails, the gateway
+        stays in the safe state for good and says so (State FMU_ERROR): after an FMI error the
+        instance's state cannot be trusted, and the thrusters must not follow it. Restart to recover."""
+        hold = StepResult(np.zeros(self.m), self.sent_alpha.copy(), 0, 0, math.nan, math.nan, np.zeros(3))
+        if self.stepper_failed is not None:
+            return hold
+        try:
+            if fresh:
+                return self.stepper.step(self.tau, faults)
+            return self.stepper.step(np.zeros(3), np.ones(self.m, dtype=bool))
+        except Exception as exc:  # fmpy raises for fmi2Error/fmi2Fatal; anything else is as bad
+            self.stepper_failed = f"{type(exc).__name__}: {exc}"
+            log.error("allocator step failed, safe state until restart: %s", self.stepper_failed)
+            return hold
 
     def _last_line(
         self, u_in: NDArray[np.float64], a_in: NDArray[np.float64], active: bool
@@ -334,7 +354,12 @@ class Gateway:
         fid = e2e.frame_id
         cnt = self.tx_counter.get(fid, -1) + 1 & 0xF
         self.tx_counter[fid] = cnt
-        data = e2e.encode(values, cnt)
+        try:
+            data = e2e.encode(values, cnt)
+        except Exception as exc:  # cantools' strict range check: a bug here must not stop the loop
+            self.stats.tx_errors += 1
+            log.error("cannot encode %s %s: %s", e2e.msg.name, values, exc)
+            return False
         msg = can.Message(arbitration_id=fid, data=data, is_extended_id=False, is_rx=False)
         try:
             bus.send(msg)
@@ -452,7 +477,10 @@ class Gateway:
         self.link.close()
         if self.traffic_log is not None:
             self.traffic_log.stop()
-        self.stepper.close()
+        try:
+            self.stepper.close()
+        except Exception as exc:  # an FMU that failed may fail to terminate too
+            log.warning("closing the allocator: %s", exc)
         s = self.stats
         log.info(
             "stopped after %d cycles (%d tau-triggered, %d safe): %d frames received, %d accepted, "
