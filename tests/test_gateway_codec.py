@@ -298,3 +298,46 @@ def test_cli_help_and_encode(capsys: pytest.CaptureFixture[str]) -> None:
     assert capsys.readouterr().out.startswith("282#")
     assert main(["run", "--engine", "fmu", "--fmu", "/nonexistent.fmu"]) == 2
     assert "fmu: file not found" in capsys.readouterr().err
+
+
+# --- the compiled hot path agrees with cantools ------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(payload=st.binary(min_size=8, max_size=8), data_id=st.integers(0, 255))
+def test_table_crc_is_cantools_profile2(payload: bytes, data_id: int) -> None:
+    from cantools.autosar.end_to_end import compute_profile2_crc
+
+    from thrustalloc_gateway.codec import crc8_h2f
+
+    assert crc8_h2f(payload, data_id) == compute_profile2_crc(payload, data_id)
+
+
+_ALL = Codec.load(DEFAULT_DBC, 8)
+_MESSAGES = [_ALL.tau, _ALL.status, _ALL.diag, _ALL.slack, _ALL.timing, *_ALL.setpoints, *_ALL.feedback]
+
+
+@settings(max_examples=300, deadline=None)
+@given(k=st.integers(0, len(_MESSAGES) - 1), data=st.data(), counter=st.integers(0, 15))
+def test_compiled_encode_and_decode_equal_cantools(k: int, data: st.DataObject, counter: int) -> None:
+    e2e = _MESSAGES[k]
+    assert e2e.fields is not None  # this protocol compiles
+    values = {}
+    for n in e2e.payload:
+        lo, hi = e2e.signal_range(n)
+        res = e2e.resolution(n)
+        raw = data.draw(st.integers(math.ceil(lo / res), math.floor(hi / res)))
+        frac = data.draw(st.sampled_from([0.0, 0.25, 0.5, -0.5, 0.49]))
+        values[n] = min(max((raw + frac) * res, lo), hi)
+    fast = e2e.encode(values, counter)
+    assert fast == e2e.encode_cantools(values, counter)
+    assert e2e.decode_payload(fast) == pytest.approx(
+        {n: v for n, v in e2e.msg.decode(fast, decode_choices=False).items() if n in e2e.payload}, abs=1e-12
+    )
+
+
+def test_compiled_encode_is_strict(codec: Codec) -> None:
+    with pytest.raises(ValueError, match="outside"):
+        codec.setpoints[0].encode({"Active": 1, "Thrust": 400000.0, "Azimuth": 0.0}, 0)
+    with pytest.raises(ValueError, match="outside"):
+        codec.tau.encode({"X": math.nan, "Y": 0.0, "N": 0.0}, 0)

@@ -11,6 +11,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import can
 import cantools
@@ -60,6 +61,13 @@ class E2EMessage:
     crc_signal: str
     counter_signal: str
     payload: tuple[str, ...]  # signal names other than CRC and counter
+    # The hot path's packing, compiled from the DBC when every payload signal is a plain little-endian
+    # integer (this protocol's are); None falls back to cantools. Tests check both agree bit for bit.
+    fields: tuple[_Field, ...] | None = None
+
+    def __post_init__(self) -> None:
+        self.fields = _compile(self.msg, self.payload)
+        self._ranges = {n: self.signal_range(n) for n in self.payload}
 
     @property
     def frame_id(self) -> int:
@@ -75,6 +83,37 @@ class E2EMessage:
         return float(self.msg.get_signal_by_name(name).scale)
 
     def encode(self, values: Mapping[str, float], counter: int) -> bytes:
+        if self.fields is None:
+            return self.encode_cantools(values, counter)
+        word = (counter & 0xF) << 8
+        for f in self.fields:
+            v = values[f.name]
+            # strict, as cantools': an out-of-range value raises instead of wrapping on the bus.
+            if not f.lo <= v <= f.hi:
+                raise ValueError(f"{self.msg.name}.{f.name}={v!r} outside [{f.lo:g}, {f.hi:g}]")
+            raw = int(f.conversion.numeric_scaled_to_raw(v))
+            if not f.raw_lo <= raw <= f.raw_hi:
+                raise ValueError(f"{self.msg.name}.{f.name}={v!r} does not fit {f.length} bits")
+            word |= (raw & f.mask) << f.start
+        data = bytearray(word.to_bytes(8, "little"))
+        data[0] = crc8_h2f(data, self.data_id)
+        return bytes(data)
+
+    def decode_payload(self, data: bytes) -> dict[str, float]:
+        """Physical values of the payload signals (no checks: the caller has checked length and CRC)."""
+        if self.fields is None:
+            decoded = _as_dict(self.msg.decode(data, decode_choices=False, scaling=True))
+            return {n: decoded[n] for n in self.payload}
+        word = int.from_bytes(data, "little")
+        out: dict[str, float] = {}
+        for f in self.fields:
+            raw = (word >> f.start) & f.mask
+            if f.signed and raw & f.sign_bit:
+                raw -= f.mask + 1
+            out[f.name] = float(f.conversion.raw_to_scaled(raw, False))
+        return out
+
+    def encode_cantools(self, values: Mapping[str, float], counter: int) -> bytes:
         data = dict(values)
         data[self.crc_signal] = 0
         data[self.counter_signal] = counter & 0xF
@@ -91,6 +130,72 @@ class E2EMessage:
         if not math.isfinite(value):
             return hi if value > 0 else (lo if value < 0 else 0.0)
         return min(max(value, lo), hi)
+
+
+@dataclass(frozen=True)
+class _Field:
+    name: str
+    start: int
+    length: int
+    signed: bool
+    mask: int
+    sign_bit: int
+    raw_lo: int
+    raw_hi: int
+    lo: float
+    hi: float
+    conversion: Any  # cantools' conversion object: its rounding and scaling, exactly
+
+
+def _compile(msg: Message, payload: tuple[str, ...]) -> tuple[_Field, ...] | None:
+    out = []
+    for name in payload:
+        sig = msg.get_signal_by_name(name)
+        if sig.byte_order != "little_endian" or sig.is_float or sig.is_multiplexer or sig.multiplexer_ids:
+            return None
+        n = int(sig.length)
+        raw_lo, raw_hi = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+        lo = -math.inf if sig.minimum is None else float(sig.minimum)
+        hi = math.inf if sig.maximum is None else float(sig.maximum)
+        out.append(
+            _Field(
+                name,
+                int(sig.start),
+                n,
+                bool(sig.is_signed),
+                (1 << n) - 1,
+                1 << (n - 1),
+                raw_lo,
+                raw_hi,
+                lo,
+                hi,
+                sig.conversion,
+            )
+        )
+    return tuple(out)
+
+
+def _crc8_h2f_table() -> tuple[int, ...]:
+    table = []
+    for b in range(256):
+        c = b
+        for _ in range(8):
+            c = ((c << 1) ^ 0x2F) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table.append(c)
+    return tuple(table)
+
+
+_CRC8_H2F = _crc8_h2f_table()
+
+
+def crc8_h2f(data: bytes | bytearray, data_id: int) -> int:
+    """AUTOSAR CRC-8H2F (poly 0x2F, init and xor-out 0xFF) over data[1:] and the data ID: E2E profile 2,
+    as cantools.autosar.end_to_end.compute_profile2_crc, table-driven for the hot path."""
+    crc = 0xFF
+    t = _CRC8_H2F
+    for b in data[1:]:
+        crc = t[crc ^ b]
+    return t[crc ^ (data_id & 0xFF)] ^ 0xFF
 
 
 def _e2e_message(db: Database, name: str) -> E2EMessage:
@@ -224,7 +329,7 @@ class Codec:
         data = bytes(frame.data)
         if len(data) != 8 or frame.dlc != 8:
             return Rejected(Reason.WRONG_LENGTH, fid, f"{len(data)} bytes")
-        if compute_profile2_crc(data, e2e.data_id) != data[0]:
+        if crc8_h2f(data, e2e.data_id) != data[0]:
             return Rejected(Reason.BAD_CHECKSUM, fid)
         counter = data[1] & 0xF
         # The counter is checked only on frames with a good CRC, so noise cannot desynchronise it.
@@ -236,18 +341,15 @@ class Codec:
     def _values(self, e2e: E2EMessage, data: bytes, counter: int) -> Decoded | Rejected:
         fid = e2e.frame_id
         try:
-            raw = _as_dict(e2e.msg.decode(data, decode_choices=False, scaling=True))
+            values = e2e.decode_payload(data)
         except Exception as exc:  # cantools decode errors on malformed payloads
             return Rejected(Reason.WRONG_LENGTH, fid, str(exc))
-        values: dict[str, float] = {}
-        for name in e2e.payload:
-            v = float(raw[name])
+        for name, v in values.items():
             if not math.isfinite(v):
                 return Rejected(Reason.NON_FINITE, fid, name)
-            lo, hi = e2e.signal_range(name)
+            lo, hi = e2e._ranges[name]
             if not lo <= v <= hi:
                 return Rejected(Reason.OUT_OF_RANGE, fid, f"{name}={v:g} outside [{lo:g}, {hi:g}]")
-            values[name] = v
         return Decoded(e2e.msg.name, fid, counter, values)
 
     def decode_any(self, frame_id: int, data: bytes) -> tuple[str, dict[str, float], bool]:
