@@ -331,9 +331,9 @@ def test_compiled_encode_and_decode_equal_cantools(k: int, data: st.DataObject, 
         values[n] = min(max((raw + frac) * res, lo), hi)
     fast = e2e.encode(values, counter)
     assert fast == e2e.encode_cantools(values, counter)
-    assert e2e.decode_payload(fast) == pytest.approx(
-        {n: v for n, v in e2e.msg.decode(fast, decode_choices=False).items() if n in e2e.payload}, abs=1e-12
-    )
+    ref = e2e.msg.decode(fast, decode_choices=False)
+    assert isinstance(ref, dict)
+    assert e2e.decode_payload(fast) == pytest.approx({n: ref[n] for n in e2e.payload}, abs=1e-12)
 
 
 def test_compiled_encode_is_strict(codec: Codec) -> None:
