@@ -21,6 +21,7 @@ from numpy.typing import NDArray
 from scipy.optimize import minimize
 
 from thrustalloc import Allocation, Allocator, AllocatorState, Status
+from thrustalloc.qp import QPProblem, QPSolution
 from thrustalloc.vessel import Vessel, load_vessel
 
 Array = NDArray[np.float64]
@@ -57,7 +58,19 @@ def _mixed_vessel() -> Vessel:
 
 
 MIXED = _mixed_vessel()
-VESSELS = {"paper": PAPER, "mixed": MIXED}
+
+
+def _must_run_vessel() -> Vessel:
+    """The paper's vessel with two thrusters that may not stop while healthy (u_min > 0), one of them
+    also thrust-rate limited: a fault still gives 0, recovery restarts at u_min."""
+    d = paper_dict()
+    d["thruster"][0]["u_min"] = 5e3
+    d["thruster"][1].update(u_min=3e3, thrust_rate_max=2e4)
+    return make_vessel(d, source="must_run.toml")
+
+
+MUST_RUN = _must_run_vessel()
+VESSELS = {"paper": PAPER, "mixed": MIXED, "must-run": MUST_RUN}
 
 
 def b_matrix(v: Vessel, alpha: Array) -> Array:
@@ -77,12 +90,14 @@ def check_sample(
     for name in ("u", "alpha", "tau", "slack"):
         assert np.all(np.isfinite(getattr(r, name))), (name, r)
     assert math.isfinite(r.power) and math.isfinite(r.det_bbt)
-    # magnitude, sector and rate limits
-    assert np.all(r.u >= v.u_min - TOL) and np.all(r.u <= v.u_max + TOL), r.u
+    # magnitude, sector and rate limits (a faulted thruster gives 0, even below a positive u_min)
+    healthy = ~faults
+    assert np.all(r.u[healthy] >= v.u_min[healthy] - TOL) and np.all(r.u <= v.u_max + TOL), r.u
     assert np.all(r.alpha >= v.alpha_min - TOL) and np.all(r.alpha <= v.alpha_max + TOL), r.alpha
     assert np.all(np.abs(r.alpha - prev.alpha) <= v.rate_max * dt + TOL), (r.alpha - prev.alpha, dt)
-    healthy = ~faults
-    du = np.abs(r.u - prev.u)[healthy]
+    # Thrust rate, from the previous thrust; a thruster back from a fault below a positive u_min restarts
+    # from u_min (magnitude limits win over the rate limit), so its rate counts from the nearest limit.
+    du = np.abs(r.u - np.clip(prev.u, v.u_min, v.u_max))[healthy]
     assert np.all(du <= (v.thrust_rate_max * dt)[healthy] + TOL), du
     # faulted thrusters: no thrust in this very sample, azimuth held
     assert np.all(r.u[faults] == 0.0), r.u
@@ -152,6 +167,7 @@ CASES = [
     Case("paper", "daqp", 3, 25, 150),
     Case("mixed", "daqp", 1, 30, 150),
     Case("mixed", "daqp", 3, 15, 100),
+    Case("must-run", "daqp", 1, 20, 150),
     Case("paper", "osqp", 1, 8, 60),
     Case("mixed", "osqp", 3, 5, 50),
 ]
@@ -245,6 +261,95 @@ def test_recovered_thruster_with_minimum_thrust_restarts_within_limits() -> None
         r = alloc.step(tau, none)
         check_sample(v, prev, tau, none, v.sample_time, r)
     assert r.u[0] > 2 * v.u_min[0]  # climbed back to share the load
+
+
+def _failing_solver(alloc: Allocator) -> None:
+    """Make every QP solve of this allocator fail, to exercise the fallback path."""
+
+    def solve(problem: QPProblem) -> QPSolution:
+        return QPSolution(np.full(problem.h.size, np.nan), False, "injected failure", 0)
+
+    alloc.backend.solve = solve
+
+
+_FALLBACK_OUTSIDE = (
+    "BUG allocator fallback: a thruster with u_min > 0 coming back from a fault has state u = 0 < u_min, "
+    "but Allocator._bounds marks the state as inside the sample's bounds (contain_state=True) unless the "
+    "thruster is also thrust-rate limited, so step() does not clip it; when the QP then fails "
+    "(SOLVER_FALLBACK) the unclipped u = 0 is output, below u_min"
+)
+
+
+@pytest.mark.xfail(strict=True, reason=_FALLBACK_OUTSIDE)
+def test_solver_failure_keeps_every_limit_on_fault_recovery() -> None:
+    """Status.SOLVER_FALLBACK promises the previous azimuths held and the thrust within limits: also for a
+    thruster that must run (u_min > 0) and has just come back from a fault."""
+    v = MUST_RUN
+    alloc = Allocator(v)
+    tau = np.array([2e5, 0.0, 0.0])
+    run(alloc, tau, 50)
+    run(alloc, tau, 5, np.array([True, False, False, False]))
+    _failing_solver(alloc)
+    prev = alloc.get_state()
+    none = np.zeros(4, dtype=bool)
+    r = alloc.step(tau, none)
+    assert r.status & Status.SOLVER_FALLBACK  # the failure was injected
+    np.testing.assert_array_equal(r.alpha, prev.alpha)
+    check_sample(v, prev, tau, none, v.sample_time, r)
+
+
+def test_solver_failure_holds_azimuths_within_limits() -> None:
+    v = MIXED
+    alloc = Allocator(v)
+    run(alloc, [5e4, 1e4, -2e5], 100)
+    _failing_solver(alloc)
+    none = np.zeros(v.m, dtype=bool)
+    for tau, faults in (([1e5, 0, 0], none), ([0, 2e4, 0], np.array([False, True, False, False])),
+                        ([math.nan, 0, 0], none), ([1e12, 0, 0], np.ones(v.m, dtype=bool))):
+        prev = alloc.get_state()
+        r = alloc.step(np.array(tau, float), faults)
+        assert r.status & Status.SOLVER_FALLBACK
+        check_sample(v, prev, np.array(tau, float), faults, v.sample_time, r)
+        np.testing.assert_array_equal(r.alpha, prev.alpha)
+
+
+def _three_thruster_vessel() -> Vessel:
+    """One wide-sector azimuth and two fixed thrusters (one of them must run): little yaw authority."""
+    d = paper_dict()
+    d["thruster"] = [
+        {"name": "azi", "type": "azimuth", "x": 30.0, "y": -2.6, "u_min": -2.7e4, "u_max": 1.5e5, "k": 0.046,
+         "thrust_rate_max": 9.5e4, "alpha_min_deg": -110.0, "alpha_max_deg": 218.0, "rate_max_deg_s": 14.0},
+        {"name": "aft", "type": "fixed", "x": -27.0, "y": -0.6, "u_min": -7.5e4, "u_max": 1.9e5, "k": 0.0055,
+         "alpha_deg": 75.0},
+        {"name": "bow", "type": "fixed", "x": 35.0, "y": 4.4, "u_min": 2.3e3, "u_max": 2.7e4, "k": 0.021,
+         "alpha_deg": -140.0},
+    ]
+    return make_vessel(d, source="three.toml")
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG QP scaling/daqp: with one azimuth and two fixed thrusters, a yaw command of 2e6-4e6 N m "
+    "(within tau_bound, 1.06e7) that the thrusters cannot meet from u = (5e4, 5e4, 1e4) needs a scaled "
+    "slack ~1e8 (slack columns 1/sqrt(2Q) = 0.022 against b ~ 4e6); daqp reports 'infeasible' for this "
+    "always-feasible QP in 14 of the 22 states tried (azimuth -100..200 deg), each a SOLVER_FALLBACK "
+    "with the azimuth frozen. Found by random vessels; seen in random runs also with 3 SQP iterations",
+)
+def test_qp_solved_for_unattainable_yaw_on_three_thruster_vessel() -> None:
+    v = _three_thruster_vessel()
+    failed = []
+    none = np.zeros(3, dtype=bool)
+    for tn in (2e6, 4e6):
+        for a0 in range(-100, 211, 30):
+            alloc = Allocator(v)
+            alloc.set_state(AllocatorState(np.radians([a0, 75.0, -140.0]), np.array([5e4, 5e4, 1e4]), np.zeros(3)))
+            prev = alloc.get_state()
+            tau = np.array([0.0, 0.0, tn])
+            r = alloc.step(tau)
+            check_sample(v, prev, tau, none, v.sample_time, r)
+            if r.status & Status.SOLVER_FALLBACK:
+                failed.append((tn, a0, r.solver_status))
+    assert not failed, failed
 
 
 def test_all_faulted() -> None:
