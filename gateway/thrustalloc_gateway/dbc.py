@@ -133,9 +133,10 @@ def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None) -> str:
             _e2e("Timing", "DP")
             + [
                 _sig("TauCounter", 12, 4, False, 1, 0, 15, "", "DP"),
-                _sig("LatencyUs", 16, 16, False, 1, 0, 65535, "us", "DP"),
-                _sig("CycleUs", 32, 16, False, 1, 0, 65535, "us", "DP"),
-                _sig("TauAgeMs", 48, 16, False, 1, 0, 65535, "ms", "DP"),
+                # 20 bits of microseconds: up to 1.05 s, a whole period even at 1 Hz
+                _sig("LatencyUs", 16, 20, False, 1, 0, 1048575, "us", "DP"),
+                _sig("CycleUs", 36, 20, False, 1, 0, 1048575, "us", "DP"),
+                _sig("TauAge", 56, 8, False, 10, 0, 2550, "ms", "DP"),
             ],
             "Latency: tau frame receipt to last setpoint sent (0 if no new tau); TauCounter: alive counter "
             "of the newest tau used.",

@@ -341,9 +341,9 @@ class Gateway:
             c.timing,
             {
                 "TauCounter": self.tau_counter,
-                "LatencyUs": min(self.last_latency_us, 65535),
-                "CycleUs": min(int((self.clock() - scheduled) * 1e6), 65535) if self.clock() >= scheduled else 0,
-                "TauAgeMs": min(int(age * 1000), 65535) if math.isfinite(age) else 65535,
+                "LatencyUs": min(self.last_latency_us, 1048575),
+                "CycleUs": min(int((self.clock() - scheduled) * 1e6), 1048575) if self.clock() >= scheduled else 0,
+                "TauAge": min(round(age * 100) * 10, 2550) if math.isfinite(age) else 2550,
             },
         )
 
