@@ -196,6 +196,57 @@ def test_random_sequences_meet_every_limit(case: Case) -> None:
     prop()
 
 
+@st.composite
+def _random_vessels(draw: st.DrawFn) -> Vessel:
+    """Any valid layout of 1-5 azimuth and fixed thrusters, reversible or not (u_min <= 0: thrusters that
+    must run are covered by the must-run vessel and test_solver_failure_keeps_every_limit_on_fault_recovery).
+    """
+    m = draw(st.integers(1, 5))
+    ths: list[dict[str, Any]] = []
+    for i in range(m):
+        u_max = draw(st.floats(1e3, 2e5))
+        t: dict[str, Any] = {
+            "name": f"t{i}", "x": draw(st.floats(-40, 40)), "y": draw(st.floats(-10, 10)), "u_max": u_max,
+            "u_min": -u_max * draw(st.sampled_from([0.0, 0.3, 1.0])), "k": draw(st.floats(0.005, 0.05)),
+        }
+        if draw(st.booleans()):
+            t["thrust_rate_max"] = draw(st.floats(1e3, 1e5))
+        if draw(st.integers(0, 2)) == 0:
+            t.update(type="fixed", alpha_deg=draw(st.floats(-180, 180)))
+        else:
+            a0, width = draw(st.floats(-180, 170)), draw(st.floats(1, 360))
+            t.update(type="azimuth", alpha_min_deg=a0, alpha_max_deg=a0 + width,
+                     rate_max_deg_s=draw(st.floats(0.5, 30)),
+                     alpha_init_deg=a0 + width * draw(st.floats(0, 1)))
+        ths.append(t)
+    d = paper_dict()
+    d["thruster"] = ths
+    d["weights"].update(omega=draw(st.floats(1e2, 1e6)), rho=draw(st.sampled_from([0.0, 3e5, 5e7])))
+    return make_vessel(d, source="random.toml")
+
+
+@settings(max_examples=30, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(_random_vessels(), st.integers(0, 2**32 - 1), st.sampled_from([1, 3]))
+def test_random_vessels_meet_every_limit(v: Vessel, seed: int, iterations: int) -> None:
+    """The same invariants for any valid vessel, under random commands (mostly held, sometimes junk),
+    fault toggles and step sizes."""
+    rng = np.random.default_rng(seed)
+    alloc = Allocator(v, sqp_iterations=iterations)
+    faults = np.zeros(v.m, dtype=bool)
+    tau = np.zeros(3)
+    for _ in range(80):
+        if rng.random() < 0.1:
+            tau = rng.uniform(-1, 1, 3) * v.tau_bound * rng.choice([0.1, 0.5, 1.5])
+        if rng.random() < 0.03:
+            tau = np.array([math.nan, 1e300, -math.inf])[rng.permutation(3)]
+        if rng.random() < 0.05:
+            faults = faults ^ (rng.random(v.m) < 0.3)
+        dt = v.sample_time * float(rng.uniform(0.5, 2.0))
+        prev = alloc.get_state()
+        r = alloc.step(tau, faults.copy(), dt)
+        check_sample(v, prev, tau, faults, dt, r)
+
+
 # --- faults ----------------------------------------------------------------------------------------------
 
 
