@@ -593,11 +593,11 @@ def test_saturated_command_keeps_solving(backend: str) -> None:
     st.lists(st.floats(0.05, 0.6), min_size=4, max_size=4),
 )
 def test_constant_attainable_command_converges(alpha_deg: list[float], u_frac: list[float]) -> None:
-    """tau = B(alpha*) u* for some allowed (alpha*, u*) reachable in 150 samples: met within 400."""
+    """tau = B(alpha*) u* for some allowed (alpha*, u*) reachable in 150 samples: met within 300."""
     v = PAPER
     tau = b_matrix(v, np.radians(alpha_deg)) @ (np.array(u_frac) * v.u_max)
     alloc = Allocator(v)
-    rs = run(alloc, tau, 400)
+    rs = run(alloc, tau, 300)
     r = rs[-1]
     assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau) + 1.0, (r.slack, tau)
     assert not r.status & Status.SATURATED
