@@ -556,6 +556,7 @@ def test_unattainable_command_best_effort(command: list[float]) -> None:
         assert r.status & Status.SATURATED
         prev = alloc.get_state()
     best = best_effort_slack(v, tau)
+    assert best > 1e-2 * q_norm(v, tau)  # truly unattainable: SATURATED is the right answer
     assert q_norm(v, r.slack) <= 1.01 * best + 1e-6 * q_norm(v, tau)
     # At a least-squares best effort the error is orthogonal to what is achieved, so tau . achieved =
     # |achieved|^2 >= 0: the achieved force never points away from the command.
