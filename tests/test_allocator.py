@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -883,6 +883,34 @@ def test_singularity_avoidance_leaves_the_singular_start() -> None:
     for r in ra[-1], rp[-1]:
         assert np.linalg.norm(r.slack) <= 1e-3 * np.linalg.norm(tau)
     assert rp[-1].power <= ra[-1].power <= 1.10 * rp[-1].power
+
+
+def test_set_weights_switches_singularity_avoidance_off() -> None:
+    """Weights changed at run time act from the next sample: rho = 0 from the singular start stays put."""
+    alloc = Allocator(PAPER)
+    alloc.set_weights(rho=0.0)
+    assert alloc.weights.rho == 0.0
+    rs = run(alloc, [2e5, 0.0, 0.0], 50)
+    assert all(np.all(r.alpha == 0.0) for r in rs)
+    alloc.set_weights(rho=PAPER.weights.rho)
+    assert run(alloc, [2e5, 0.0, 0.0], 50)[-1].det_bbt > 0.0
+
+
+def test_set_weights_must_fit_the_vessel() -> None:
+    alloc = Allocator(PAPER)
+    with pytest.raises(ValueError):
+        alloc.set_weights(omega=(1e4, 1e4, 1e4))
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="BUG Allocator.__init__ does not check weights= against the vessel (only the weights setter "
+    "does): omega with 3 entries for 4 thrusters is accepted and the first step() then fails inside "
+    "SqpStep.build with 'zip() argument 2 is longer than argument 1'",
+)
+def test_constructor_weights_must_fit_the_vessel() -> None:
+    with pytest.raises(ValueError, match="omega"):
+        Allocator(PAPER, weights=replace(PAPER.weights, omega=(1e4, 1e4, 1e4)))
 
 
 def test_singularity_escape_is_deterministic() -> None:
