@@ -744,6 +744,40 @@ def test_state_from_short_bytes_is_value_error(bad: bytes) -> None:
         AllocatorState.from_bytes(bad)
 
 
+_SET_STATE_BUG = (
+    "BUG set_state accepts azimuths outside the sector or not finite (e.g. a state restored from a file "
+    "written for another vessel, or corrupted): with alpha = 40 deg in a 25 deg sector the rate bounds "
+    "[alpha - r, alpha + r] and the sector do not intersect, daqp reports 'infeasible' (SOLVER_FALLBACK) "
+    "and every later output keeps alpha = 40 deg; a NaN azimuth stays NaN in every output. Against the "
+    "module's promise of never producing NaN or out-of-limit output; set_state should reject (ValueError) "
+    "or clip, as reset() does"
+)
+
+
+@pytest.mark.parametrize(
+    "alpha_deg, u",
+    [
+        pytest.param([40.0, 0, 0, 0], [5e4, 0, 0, 0], marks=pytest.mark.xfail(strict=True, reason=_SET_STATE_BUG)),
+        pytest.param([math.nan, 0, 0, 0], [0, 0, 0, 0], marks=pytest.mark.xfail(strict=True, reason=_SET_STATE_BUG)),
+        ([0, 0, 0, 0], [2e5, 0, 0, 0]),
+        ([0, 0, 0, 0], [math.inf, 0, 0, 0]),
+    ],
+    ids=["alpha outside sector", "nan alpha", "u above u_max", "inf u"],
+)
+def test_set_state_outside_limits_is_rejected_or_made_safe(alpha_deg: list[float], u: list[float]) -> None:
+    v = PAPER
+    alloc = Allocator(v)
+    try:
+        alloc.set_state(AllocatorState(np.radians(alpha_deg), np.array(u, float), np.zeros(3)))
+    except ValueError:
+        return
+    for _ in range(3):
+        r = alloc.step(np.array([1e5, 0.0, 0.0]))
+        assert np.all(np.isfinite(r.u)) and np.all(np.isfinite(r.alpha))
+        assert np.all(r.u >= v.u_min) and np.all(r.u <= v.u_max), r.u
+        assert np.all(r.alpha >= v.alpha_min) and np.all(r.alpha <= v.alpha_max), r.alpha
+
+
 def test_get_state_is_a_copy() -> None:
     alloc = Allocator(PAPER)
     run(alloc, [1e5, 0, 0], 5)
