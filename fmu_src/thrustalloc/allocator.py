@@ -136,6 +136,14 @@ class Allocator:
         m = self._m
         if state.alpha.shape != (m,) or state.u.shape != (m,) or state.tau.shape != (3,):
             raise ValueError(f"state is for {state.alpha.size} thrusters, vessel has {m}")
+        v = self.vessel
+        for name, value, lo, hi in (("alpha", state.alpha, v.alpha_min, v.alpha_max), ("u", state.u, v.u_min, v.u_max)):
+            # A faulted thruster may sit at u = 0 outside [u_min, u_max]; anything else is not a state of ours.
+            ok = np.isfinite(value) & (((value >= lo - 1e-9) & (value <= hi + 1e-9)) | ((value == 0) & (name == "u")))
+            if not ok.all():
+                raise ValueError(f"state.{name}[{int(np.argmin(ok))}] = {value[np.argmin(ok)]} is outside its limits")
+        if not np.isfinite(state.tau).all():
+            raise ValueError("state.tau is not finite")
         self._set(np.concatenate([state.u, state.alpha]).astype(float).tolist(), state.tau.astype(float).tolist())
 
     @property
@@ -159,7 +167,9 @@ class Allocator:
         z, rate, m = self._z, self._rate_dt[1], self._m
         lo = [zmin if zmin > zi - r else zi - r for zmin, zi, r in zip(self._z_min, z, rate, strict=True)]
         hi = [zmax if zmax < zi + r else zi + r for zmax, zi, r in zip(self._z_max, z, rate, strict=True)]
-        inside = True  # z within [lo, hi]: true by construction unless adjusted below
+        # Is the previous z inside? The azimuths always are (in sector, and within one rate step of
+        # themselves); a thrust may not be, e.g. 0 below u_min > 0 just after a fault cleared.
+        inside = all(lo_i <= zi <= hi_i for lo_i, zi, hi_i in zip(lo[:m], z[:m], hi[:m], strict=True))
         if self._thrust_rate_limited:
             for i in range(m):
                 if lo[i] > hi[i]:

@@ -14,6 +14,13 @@ _EXIT = {1: "optimal", 2: "soft_optimal", -1: "infeasible", -2: "cycling", -3: "
          -4: "iteration_limit", -5: "nonconvex", -6: "initial_infeasible"}
 
 
+# DAQP's pivot tolerance for a singular active set (default ~1e-11 relative). When every thrust and
+# azimuth bound is active only the slack carries the equality rows, and their pivot is 1/(2Q) against
+# the thrusters' |B|^2/W'' ~ 1e7-1e10: DAQP then declares the (always feasible) QP infeasible. Found by
+# the allocator's random-vessel tests; 1e-14 solves those with KKT residuals ~1e-10.
+SING_TOL = 1e-14
+
+
 class DaqpBackend:
     name = "daqp"
 
@@ -35,7 +42,9 @@ class DaqpBackend:
             self._hess, self._h_src = np.diag(problem.h), problem.h
         bu = np.concatenate([problem.ub, problem.b_eq])
         bl = np.concatenate([problem.lb, problem.b_eq])
-        x, _fval, exitflag, info = daqp.solve(self._hess, problem.f, problem.a_eq, bu, bl, self._sense)
+        x, _fval, exitflag, info = daqp.solve(
+            self._hess, problem.f, problem.a_eq, bu, bl, self._sense, sing_tol=SING_TOL
+        )
         # One sum is non-finite iff any entry is (a Python sum: cheaper than numpy's for a few entries).
         ok = exitflag == 1 and math.isfinite(sum(x.tolist()))
         return QPSolution(x, ok, _EXIT.get(exitflag, f"exitflag {exitflag}"), info["iterations"])
