@@ -95,7 +95,7 @@ class Allocator:
         self.vessel = v = vessel
         self.backend_name = backend
         self.backend = make_backend(backend)
-        self._sqp = SqpStep(vessel, weights or vessel.weights, self.backend)
+        self._sqp = SqpStep(vessel, check_weights(weights or vessel.weights, vessel.m), self.backend)
         self.sqp_iterations = sqp_iterations
         self._m = v.m
         # z = (u, alpha) as one list of floats: limits, rates and the recovery act on it element-wise.
@@ -152,9 +152,7 @@ class Allocator:
 
     @weights.setter
     def weights(self, weights: Weights) -> None:
-        if len(weights.omega) != self._m:
-            raise ValueError(f"omega needs {self._m} entries, got {len(weights.omega)}")
-        self._sqp.set_weights(weights)
+        self._sqp.set_weights(check_weights(weights, self._m))
 
     def set_weights(self, **changes: float | tuple[float, ...]) -> None:
         self.weights = replace(self.weights, **changes)  # type: ignore[arg-type]
@@ -268,6 +266,20 @@ class Allocator:
             solver_status=solver_status,
             iterations=iterations,
         )
+
+
+def check_weights(w: Weights, m: int) -> Weights:
+    """The weights of criterion (3) for m thrusters, or ValueError naming what is wrong."""
+    if len(w.Q) != 3 or len(w.omega) != m:
+        raise ValueError(f"weights need 3 Q and {m} omega entries, got {len(w.Q)} Q and {len(w.omega)} omega")
+    for name, values, positive in (
+        ("Q", w.Q, True), ("omega", w.omega, True), ("rho", (w.rho,), False),
+        ("epsilon", (w.epsilon,), True), ("power_smoothing", (w.power_smoothing,), True),
+    ):
+        for x in values:
+            if not (math.isfinite(x) and (x > 0 if positive else x >= 0)):
+                raise ValueError(f"weights.{name} must be finite and {'> 0' if positive else '>= 0'}, got {x}")
+    return w
 
 
 def _clip(z: list[float], bounds: SampleBounds) -> list[float]:
