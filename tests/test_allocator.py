@@ -323,15 +323,6 @@ def _failing_solver(alloc: Allocator) -> None:
     alloc.backend.solve = solve
 
 
-_FALLBACK_OUTSIDE = (
-    "BUG allocator fallback: a thruster with u_min > 0 coming back from a fault has state u = 0 < u_min, "
-    "but Allocator._bounds marks the state as inside the sample's bounds (contain_state=True) unless the "
-    "thruster is also thrust-rate limited, so step() does not clip it; when the QP then fails "
-    "(SOLVER_FALLBACK) the unclipped u = 0 is output, below u_min"
-)
-
-
-@pytest.mark.xfail(strict=True, reason=_FALLBACK_OUTSIDE)
 def test_solver_failure_keeps_every_limit_on_fault_recovery() -> None:
     """Status.SOLVER_FALLBACK promises the previous azimuths held and the thrust within limits: also for a
     thruster that must run (u_min > 0) and has just come back from a fault."""
@@ -378,15 +369,9 @@ def _three_thruster_vessel() -> Vessel:
     return make_vessel(d, source="three.toml")
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG QP scaling/daqp: with one azimuth and two fixed thrusters, a yaw command of 2e6-4e6 N m "
-    "(within tau_bound, 1.06e7) that the thrusters cannot meet from u = (5e4, 5e4, 1e4) needs a scaled "
-    "slack ~1e8 (slack columns 1/sqrt(2Q) = 0.022 against b ~ 4e6); daqp reports 'infeasible' for this "
-    "always-feasible QP in 14 of the 22 states tried (azimuth -100..200 deg), each a SOLVER_FALLBACK "
-    "with the azimuth frozen. Found by random vessels; seen in random runs also with 3 SQP iterations",
-)
 def test_qp_solved_for_unattainable_yaw_on_three_thruster_vessel() -> None:
+    """With every thrust and azimuth bound active only the slack carries the equality rows; the QP is
+    always feasible and must be solved (found by random vessels: daqp once reported 'infeasible')."""
     v = _three_thruster_vessel()
     failed = []
     none = np.zeros(3, dtype=bool)
@@ -744,27 +729,18 @@ def test_state_from_short_bytes_is_value_error(bad: bytes) -> None:
         AllocatorState.from_bytes(bad)
 
 
-_SET_STATE_BUG = (
-    "BUG set_state accepts azimuths outside the sector or not finite (e.g. a state restored from a file "
-    "written for another vessel, or corrupted): with alpha = 40 deg in a 25 deg sector the rate bounds "
-    "[alpha - r, alpha + r] and the sector do not intersect, daqp reports 'infeasible' (SOLVER_FALLBACK) "
-    "and every later output keeps alpha = 40 deg; a NaN azimuth stays NaN in every output. Against the "
-    "module's promise of never producing NaN or out-of-limit output; set_state should reject (ValueError) "
-    "or clip, as reset() does"
-)
-
-
 @pytest.mark.parametrize(
     "alpha_deg, u",
     [
-        pytest.param([40.0, 0, 0, 0], [5e4, 0, 0, 0], marks=pytest.mark.xfail(strict=True, reason=_SET_STATE_BUG)),
-        pytest.param([math.nan, 0, 0, 0], [0, 0, 0, 0], marks=pytest.mark.xfail(strict=True, reason=_SET_STATE_BUG)),
+        ([40.0, 0, 0, 0], [5e4, 0, 0, 0]),
+        ([math.nan, 0, 0, 0], [0, 0, 0, 0]),
         ([0, 0, 0, 0], [2e5, 0, 0, 0]),
         ([0, 0, 0, 0], [math.inf, 0, 0, 0]),
     ],
     ids=["alpha outside sector", "nan alpha", "u above u_max", "inf u"],
 )
 def test_set_state_outside_limits_is_rejected_or_made_safe(alpha_deg: list[float], u: list[float]) -> None:
+    """A state from another vessel or a corrupted file: refused, or at least never reaching the output."""
     v = PAPER
     alloc = Allocator(v)
     try:
@@ -936,12 +912,6 @@ def test_set_weights_must_fit_the_vessel() -> None:
         alloc.set_weights(omega=(1e4, 1e4, 1e4))
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="BUG Allocator.__init__ does not check weights= against the vessel (only the weights setter "
-    "does): omega with 3 entries for 4 thrusters is accepted and the first step() then fails inside "
-    "SqpStep.build with 'zip() argument 2 is longer than argument 1'",
-)
 def test_constructor_weights_must_fit_the_vessel() -> None:
     with pytest.raises(ValueError, match="omega"):
         Allocator(PAPER, weights=replace(PAPER.weights, omega=(1e4, 1e4, 1e4)))
