@@ -15,6 +15,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -97,12 +98,13 @@ class Gw:
 
 
 @pytest.fixture(scope="module")
-def gw(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gw]:
+def gw() -> Iterator[Gw]:
     if not _vcan_up(CHANNEL):
         _unavailable(f"{CHANNEL} is not available (no up vcan interface{' even in the VM' if IN_VM else ''})")
     from thrustalloc.fmu_build import build_fmu
 
-    tmp = tmp_path_factory.mktemp("gw")
+    # Not under pytest's basetemp: a concurrent pytest of the same user may rotate it away.
+    tmp = Path(tempfile.mkdtemp(prefix="thrustalloc-gw-vcan-"))
     fmu = build_fmu(None, tmp).fmu
     vessel = load_vessel()
     log_file = tmp / "traffic.asc"
@@ -121,6 +123,7 @@ def gw(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Gw]:
             proc.wait()
         g.peer.bus.shutdown()
         print(err.read_text()[-3000:])
+        shutil.rmtree(tmp, ignore_errors=True)
 
 
 SATURATED = 1  # thrustalloc.allocator.Status.SATURATED: the command is not attained
@@ -230,9 +233,27 @@ def _can_utils() -> None:
         _unavailable("can-utils (cansend/candump) not installed: apt-get install can-utils")
 
 
+def _cycles(decoded: str) -> list[dict[str, dict[str, float]]]:
+    """Gateway cycles from `decode` output: each starts at ThrusterSetpoint1 and holds the frames up to the
+    next one, by message name, as numbers (the State choice text dropped)."""
+    cycles: list[dict[str, dict[str, float]]] = []
+    for ln in decoded.splitlines():
+        m = re.search(r" (\w+) counter=(\d+) crc=(ok|BAD) (.*)$", ln)
+        if not m or m[3] != "ok":
+            continue
+        name, fields = m[1], dict(kv.split("=") for kv in m[4].split())
+        if name == "ThrusterSetpoint1":
+            cycles.append({})
+        if cycles:
+            cycles[-1][name] = {k: float(re.sub(r"\(.*\)", "", v)) for k, v in fields.items()}
+    return cycles
+
+
 def test_cansend_candump_interop(gw: Gw) -> None:
-    """The README walk-through: encode tau for cansend, watch the setpoints with candump, decode."""
+    """The README walk-through: encode tau for cansend, watch the setpoints with candump, decode them, and
+    check the setpoints candump saw against the command."""
     _can_utils()
+    tau = (100000.0, 0.0, 100000.0)
     # The stream timed out (previous test), so the first cansend frame is the counter's new reference.
     frames = subprocess.run(
         _gateway_cmd() + ["encode", "TauCommand", "X=100000", "N=100000", "--count", "16"],
@@ -251,10 +272,8 @@ def test_cansend_candump_interop(gw: Gw) -> None:
             # Each frame starts a cycle at once (spawning cansend in the VM may take longer than the
             # 0.3 s timeout, so the gateway may fall back to the safe state between frames).
             gw.peer.wait_status(2 + 4 * SLACK, lambda s: s["State"] == STATE_RUNNING)
-            gw.peer.pump(0.02)  # the slack and timing frames of the same cycle
-        s = gw.peer.snap
-        assert s.status["RejectedFrames"] == rejected, s.status
-        assert_tracks(gw, (100000.0, 0.0, 100000.0))
+        gw.peer.pump(0.05)
+        assert gw.peer.snap.status["RejectedFrames"] == rejected, gw.peer.snap.status
     finally:
         time.sleep(0.2)
         dump.send_signal(signal.SIGINT)
@@ -264,9 +283,25 @@ def test_cansend_candump_interop(gw: Gw) -> None:
     ).stdout
     lines = decoded.splitlines()
     assert any("TauCommand counter=11 crc=ok X=100000 Y=0 N=100000" in ln for ln in lines), decoded[-2000:]
-    sp = [ln for ln in lines if "ThrusterSetpoint1 " in ln and "Active=1" in ln]
-    assert sp and all("crc=ok" in ln for ln in sp)
-    assert any("GatewayStatus" in ln and "State=1(RUNNING)" in ln for ln in lines)
+    assert not any("crc=BAD" in ln for ln in lines)
+    running = [
+        c
+        for c in _cycles(decoded)
+        if len(c) >= 8
+        and c["GatewayStatus"]["State"] == STATE_RUNNING
+        and all(c[f"ThrusterSetpoint{i}"]["Active"] == 1 for i in range(1, 5))
+    ]
+    assert len(running) >= 10, decoded[-3000:]
+    v, codec = gw.vessel, gw.peer.codec
+    res = np.array([codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")])
+    for c in running[-3:]:
+        u = np.array([c[f"ThrusterSetpoint{i}"]["Thrust"] for i in range(1, 5)])
+        a = np.array([c[f"ThrusterSetpoint{i}"]["Azimuth"] for i in range(1, 5)])
+        slack = np.array([c["GatewaySlack"][n] for n in ("SlackX", "SlackY", "SlackN")])
+        got = achieved_tau(u, a, v.x, v.y)
+        tol = quantisation_bound(codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0]) + res / 2
+        assert np.all(np.abs(got + slack - np.array(tau)) <= tol), (c, got, tol)
+        assert np.all(np.abs(got - np.array(tau)) <= tol + res), (c, got, tol)
     gw.to_safe()
 
 
