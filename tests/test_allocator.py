@@ -198,16 +198,15 @@ def test_random_sequences_meet_every_limit(case: Case) -> None:
 
 @st.composite
 def _random_vessels(draw: st.DrawFn) -> Vessel:
-    """Any valid layout of 1-5 azimuth and fixed thrusters, reversible or not (u_min <= 0: thrusters that
-    must run are covered by the must-run vessel and test_solver_failure_keeps_every_limit_on_fault_recovery).
-    """
+    """Any valid layout of 1-5 azimuth and fixed thrusters: ahead-only, reversible, or must-run (u_min > 0),
+    some thrust-rate limited, sectors up to the full circle."""
     m = draw(st.integers(1, 5))
     ths: list[dict[str, Any]] = []
     for i in range(m):
         u_max = draw(st.floats(1e3, 2e5))
         t: dict[str, Any] = {
             "name": f"t{i}", "x": draw(st.floats(-40, 40)), "y": draw(st.floats(-10, 10)), "u_max": u_max,
-            "u_min": -u_max * draw(st.sampled_from([0.0, 0.3, 1.0])), "k": draw(st.floats(0.005, 0.05)),
+            "u_min": u_max * draw(st.sampled_from([0.0, -0.3, -1.0, 0.1])), "k": draw(st.floats(0.005, 0.05)),
         }
         if draw(st.booleans()):
             t["thrust_rate_max"] = draw(st.floats(1e3, 1e5))
