@@ -548,9 +548,9 @@ def test_unattainable_command_best_effort(command: list[float]) -> None:
 
 
 _OSQP_SATURATED = (
-    "BUG osqp backend: when the command is unattainable OSQP returns 'primal infeasible' or 'solved "
-    "inaccurate' for the QP (always feasible: the slack is free) on almost every sample, so the allocator "
-    "falls back (SOLVER_FALLBACK) and holds the azimuths instead of turning them towards the command"
+    "BUG osqp backend: for an unattainable command (1e6 N, 5e5 N, 0) OSQP returns 'primal infeasible' on "
+    "398 of 400 samples for a QP that is always feasible (the slack is free), so the allocator falls back "
+    "(SOLVER_FALLBACK) and holds the azimuths near 0.2 deg instead of turning them to 25 deg (daqp)"
 )
 
 
@@ -795,9 +795,9 @@ STEADY = {
     "surge, sway, yaw": [1.5e5, 2e4, -3e5],
 }
 _OSQP_NO_CONVERGENCE = (
-    "BUG osqp backend: on the attainable steady command (1.5e5 N, 2e4 N, -3e5 Nm) OSQP ends most samples "
-    "with 'maximum iterations reached' / 'primal infeasible inaccurate' (SOLVER_FALLBACK), the azimuths "
-    "stay within 0.1 deg of the start and the 2e4 N sway is never produced, while daqp meets the command"
+    "BUG osqp backend: on the attainable steady command (1.5e5 N, 2e4 N, -3e5 Nm) OSQP ends 399 of 400 "
+    "samples 'solved inaccurate' (taken as failed: SOLVER_FALLBACK), the azimuths stay at 0.1 deg and the "
+    "2e4 N sway is never produced, while daqp meets the command (azimuths 8/-4/10/16 deg)"
 )
 
 
