@@ -319,7 +319,7 @@ def _failing_solver(alloc: Allocator) -> None:
     def solve(problem: QPProblem) -> QPSolution:
         return QPSolution(np.full(problem.h.size, np.nan), False, "injected failure", 0)
 
-    alloc.backend.solve = solve
+    vars(alloc.backend)["solve"] = solve  # an instance attribute shadows the method
 
 
 def test_solver_failure_keeps_every_limit_on_fault_recovery() -> None:
