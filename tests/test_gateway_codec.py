@@ -341,3 +341,12 @@ def test_compiled_encode_is_strict(codec: Codec) -> None:
         codec.setpoints[0].encode({"Active": 1, "Thrust": 400000.0, "Azimuth": 0.0}, 0)
     with pytest.raises(ValueError, match="outside"):
         codec.tau.encode({"X": math.nan, "Y": 0.0, "N": 0.0}, 0)
+
+
+def test_every_signal_range_fits_its_bits() -> None:
+    for e2e in _MESSAGES:
+        assert e2e.fields is not None
+        for f in e2e.fields:
+            lo_raw = f.conversion.numeric_scaled_to_raw(f.lo)
+            hi_raw = f.conversion.numeric_scaled_to_raw(f.hi)
+            assert f.raw_lo <= lo_raw <= hi_raw <= f.raw_hi, (e2e.msg.name, f.name)

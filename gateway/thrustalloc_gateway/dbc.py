@@ -49,7 +49,7 @@ def _sig(
     name: str, start: int, length: int, signed: bool, scale: float, lo: float, hi: float, unit: str, rx: str
 ) -> str:
     sign = "-" if signed else "+"
-    return f' SG_ {name} : {start}|{length}@1{sign} ({scale:g},0) [{lo:g}|{hi:g}] "{unit}" {rx}'
+    return f' SG_ {name} : {start}|{length}@1{sign} ({scale:.12g},0) [{lo:.12g}|{hi:.12g}] "{unit}" {rx}'
 
 
 def _e2e(prefix: str, rx: str) -> list[str]:
