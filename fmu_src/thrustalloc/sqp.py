@@ -52,7 +52,9 @@ class StepResult:
     qp: QPSolution
 
 
-def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds) -> list[float]:
+def penalty_gradient(
+    vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds, escape: EscapeDirection | None = None
+) -> list[float]:
     """Gradient of rho/(eps + det(B B^T)) at alpha_k, with an escape from exactly singular points.
 
     At a singular configuration that is a stationary point of det (e.g. all azimuths equal in the paper's
@@ -72,7 +74,7 @@ def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bound
         step = 0.5 * (a_hi - a_lo)
         if float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
             alpha = np.array(lin.alpha)
-            direction = _escape_direction(vessel, alpha, step > 0)
+            direction = (escape or EscapeDirection(vessel))(alpha, step > 0)
             probe = np.clip(alpha + step * direction, a_lo, a_hi)
             det, g = manipulability(probe, vessel.x, vessel.y)
             grad = g.tolist()
@@ -80,30 +82,45 @@ def penalty_gradient(vessel: Vessel, weights: Weights, lin: Linearisation, bound
     return [slope * gi for gi in grad]
 
 
-def _escape_direction(vessel: Vessel, alpha: Array, movable: NDArray[np.bool_]) -> Array:
+class EscapeDirection:
     """Direction (max-norm 1) out of a singular point: see penalty_gradient.
 
     Candidates: every positive-curvature eigenvector with both signs and, because the top eigenvalue is
     often repeated (symmetric layouts) so LAPACK's basis of that plane is arbitrary, 24 directions
-    around the plane of the top two eigenvectors.
+    around the plane of the top two eigenvectors. This costs milliseconds, so the last answer is kept:
+    thrusters held at a singular configuration (e.g. parallel at the sector's edge by a saturating
+    command) would otherwise pay it every sample.
     """
-    hess = manipulability_hessian(alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
-    vals, vecs = np.linalg.eigh(hess)
-    positive = vecs[:, vals > 1e-9 * max(float(np.abs(vals).max()), 1e-300)]
-    candidates = [sign * positive[:, j] for j in range(positive.shape[1]) for sign in (1.0, -1.0)]
-    if positive.shape[1] >= 2:
-        for theta in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
-            candidates.append(np.cos(theta) * positive[:, -1] + np.sin(theta) * positive[:, -2])
-    best, best_det = np.zeros(vessel.m), 0.0
-    for c in candidates:
-        d = np.zeros(vessel.m)
-        d[movable] = c
-        d /= np.abs(d).max()
-        ahead = np.clip(alpha + ESCAPE_LOOKAHEAD * d, vessel.alpha_min, vessel.alpha_max)
-        det_ahead = manipulability(ahead, vessel.x, vessel.y)[0]
-        if det_ahead > best_det:
-            best, best_det = d, det_ahead
-    return best
+
+    def __init__(self, vessel: Vessel) -> None:
+        self.vessel = vessel
+        self._last: tuple[bytes, Array] | None = None
+
+    def __call__(self, alpha: Array, movable: NDArray[np.bool_]) -> Array:
+        key = alpha.tobytes() + movable.tobytes()
+        if self._last is None or self._last[0] != key:
+            self._last = (key, self._compute(alpha, movable))
+        return self._last[1]
+
+    def _compute(self, alpha: Array, movable: NDArray[np.bool_]) -> Array:
+        vessel = self.vessel
+        hess = manipulability_hessian(alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
+        vals, vecs = np.linalg.eigh(hess)
+        positive = vecs[:, vals > 1e-9 * max(float(np.abs(vals).max()), 1e-300)]
+        candidates = [sign * positive[:, j] for j in range(positive.shape[1]) for sign in (1.0, -1.0)]
+        if positive.shape[1] >= 2:
+            for theta in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
+                candidates.append(np.cos(theta) * positive[:, -1] + np.sin(theta) * positive[:, -2])
+        best, best_det = np.zeros(vessel.m), 0.0
+        for c in candidates:
+            d = np.zeros(vessel.m)
+            d[movable] = c
+            d /= np.abs(d).max()
+            ahead = np.clip(alpha + ESCAPE_LOOKAHEAD * d, vessel.alpha_min, vessel.alpha_max)
+            det_ahead = manipulability(ahead, vessel.x, vessel.y)[0]
+            if det_ahead > best_det:
+                best, best_det = d, det_ahead
+        return best
 
 
 class SqpStep:
@@ -123,6 +140,7 @@ class SqpStep:
         self._unidirectional = (vessel.u_min >= 0.0).tolist()
         self._inf = [math.inf] * 3
         self._minus_inf = [-math.inf] * 3
+        self._escape = EscapeDirection(vessel)
         self.set_weights(weights)
 
     def set_weights(self, weights: Weights) -> None:
@@ -144,7 +162,7 @@ class SqpStep:
         grad_u, s_u = self._power.gradient_and_scale(u_k)
         s_a, s_q = self._s_alpha, self._s_slack
         f = [g * s for g, s in zip(grad_u, s_u, strict=True)]
-        pen = penalty_gradient(self.vessel, w, lin, bounds) if w.rho else [0.0] * m
+        pen = penalty_gradient(self.vessel, w, lin, bounds, self._escape) if w.rho else [0.0] * m
         f += [
             (tw * (a - ap) + p) * s
             for tw, a, ap, p, s in zip(self._two_omega, lin.alpha, alpha_prev, pen, s_a, strict=True)
