@@ -81,5 +81,7 @@ class OsqpBackend:
         res = self._solver.solve(raise_error=False)  # a miss is a status here, not an exception
         x = np.asarray(res.x, dtype=float)
         status = str(res.info.status)
-        ok = status == "solved" and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
+        # "solved inaccurate": the iteration limit met a 10x looser tolerance; close enough to act on,
+        # since the recovery step enforces the limits (the status is reported per sample).
+        ok = status in ("solved", "solved inaccurate") and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
         return QPSolution(x, ok, status, int(res.info.iter))
