@@ -467,6 +467,9 @@ def _guest_script(cmd: Sequence[str], cwd: str, env: dict[str, str], rc_file: Pa
         if re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", k):
             lines.append(f"export {k}={shlex.quote(v)}")
     lines.append(f"export {ENV_IN_VM}=1")
+    # Temp files in the guest's own tmpfs: 9p cannot keep an unlinked-but-open file (what
+    # tempfile.TemporaryFile, and so pytest's output capture, relies on), which vanished after ~10 s.
+    lines.append("export TMPDIR=/dev/shm")
     lines.append("umask 022")
     q_cwd, q_rc = shlex.quote(cwd), shlex.quote(str(rc_file))
     lines.append(f"cd {q_cwd} || {{ echo vcan-vm: cannot cd to {q_cwd}; echo 126 > {q_rc}; exit; }}")
