@@ -41,6 +41,7 @@ class Status(enum.IntFlag):
 
 _SATURATED, _CLAMPED, _REJECTED = int(Status.SATURATED), int(Status.INPUT_CLAMPED), int(Status.INPUT_REJECTED)
 _FALLBACK, _ALL_FAULTED = int(Status.SOLVER_FALLBACK), int(Status.ALL_FAULTED)
+_STATUS = [Status(i) for i in range(32)]  # every combination, looked up rather than constructed
 
 
 @dataclass
@@ -163,11 +164,15 @@ class Allocator:
         if self._rate_dt[0] != dt:
             self._rate_dt = (dt, [r * dt for r in self._z_rate])
         z, rate, m = self._z, self._rate_dt[1], self._m
-        lo = [zmin if zmin > zi - r else zi - r for zmin, zi, r in zip(self._z_min, z, rate, strict=True)]
-        hi = [zmax if zmax < zi + r else zi + r for zmax, zi, r in zip(self._z_max, z, rate, strict=True)]
+        lo = [zmin if zmin > zi - r else zi - r for zmin, zi, r in zip(self._z_min, z, rate, strict=False)]
+        hi = [zmax if zmax < zi + r else zi + r for zmax, zi, r in zip(self._z_max, z, rate, strict=False)]
         # Is the previous z inside? The azimuths always are (in sector, and within one rate step of
         # themselves); a thrust may not be, e.g. 0 below u_min > 0 just after a fault cleared.
-        inside = all(lo_i <= zi <= hi_i for lo_i, zi, hi_i in zip(lo[:m], z[:m], hi[:m], strict=True))
+        inside = True
+        for i in range(m):
+            if not lo[i] <= z[i] <= hi[i]:
+                inside = False
+                break
         if self._thrust_rate_limited:
             for i in range(m):
                 if lo[i] > hi[i]:
@@ -188,7 +193,8 @@ class Allocator:
     def _command(self, tau: ArrayLike) -> tuple[list[float], int]:
         """The command this sample acts on: non-finite rejected (last accepted kept), absurd clamped."""
         status = 0  # Status bits as a plain int on the hot path (IntFlag arithmetic costs ~1 us a step)
-        t = np.asarray(tau, dtype=float).reshape(3).tolist()
+        arr = tau if isinstance(tau, np.ndarray) and tau.dtype == np.float64 else np.asarray(tau, float)
+        t = arr.reshape(3).tolist()
         isfinite = math.isfinite
         if not (isfinite(t[0]) and isfinite(t[1]) and isfinite(t[2])):
             status |= _REJECTED
@@ -196,7 +202,7 @@ class Allocator:
         lx, ly, ln = self._tau_limit
         if abs(t[0]) > lx or abs(t[1]) > ly or abs(t[2]) > ln:
             status |= _CLAMPED
-            t = [min(max(x, -lim), lim) for x, lim in zip(t, self._tau_limit, strict=True)]
+            t = [min(max(x, -lim), lim) for x, lim in zip(t, self._tau_limit, strict=False)]
         return t, status
 
     def qp(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> tuple[QPProblem, Array]:
@@ -234,7 +240,7 @@ class Allocator:
                 status |= _FALLBACK
                 break
             if self.sqp_iterations > 1:
-                moved = max(abs(a - b) for a, b in zip(res.z, z_k, strict=True))
+                moved = max(abs(a - b) for a, b in zip(res.z, z_k, strict=False))
                 z_k = res.z
                 if moved < 1e-12 * max(self._z_max):
                     break
@@ -244,7 +250,7 @@ class Allocator:
         u, alpha = z_k[:m], z_k[m:]
         lin = self._sqp.layout.linearise(alpha)
         ax = ay = an = power = 0.0
-        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=True):
+        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=False):
             ax += b0 * ui
             ay += b1 * ui
             an += b2 * ui
@@ -262,7 +268,7 @@ class Allocator:
             slack=np.array(slack),
             power=power,
             det_bbt=lin.det,
-            status=Status(status),
+            status=_STATUS[status],
             solver_status=solver_status,
             iterations=iterations,
         )

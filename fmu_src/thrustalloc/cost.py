@@ -45,7 +45,7 @@ class PowerModel:
     def gradient_and_scale(self, u: list[float]) -> tuple[list[float], list[float]]:
         sqrt, floor = math.sqrt, self._sqrt_smoothing
         grad, scale = [], []
-        for ui, (g, c) in zip(u, self._coef, strict=True):
+        for ui, (g, c) in zip(u, self._coef, strict=False):
             r = sqrt(abs(ui))
             grad.append(math.copysign(r, ui) * g)
             scale.append(sqrt(r if r > floor else floor) * c)

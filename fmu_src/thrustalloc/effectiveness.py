@@ -104,7 +104,7 @@ class Layout:
         cos, sin = math.cos, math.sin
         b: list[Column] = []
         db: list[Column] = []
-        for a, (x, y) in zip(alpha, self.xy, strict=True):
+        for a, (x, y) in zip(alpha, self.xy, strict=False):
             c, s = cos(a), sin(a)
             b.append((c, s, x * s - y * c))
             db.append((-s, c, y * s + x * c))
@@ -123,6 +123,6 @@ class Layout:
         grad = [
             2.0 * (b0 * (c00 * d0 + c01 * d1 + c02 * d2) + b1 * (c01 * d0 + c11 * d1 + c12 * d2)
                    + b2 * (c02 * d0 + c12 * d1 + c22 * d2))
-            for (b0, b1, b2), (d0, d1, d2) in zip(b, db, strict=True)
+            for (b0, b1, b2), (d0, d1, d2) in zip(b, db, strict=False)
         ]
         return Linearisation(list(alpha), b, db, det, grad, m00 + m11 + m22)

@@ -134,6 +134,7 @@ class SqpStep:
         self.backend = backend
         self.layout = Layout(vessel.x, vessel.y)
         self._m = m = vessel.m
+        self._n = 2 * m + 3
         ones = np.ones(2 * m + 3)
         ones.setflags(write=False)  # constant: backends may cache what they derive from it
         self._ones = ones
@@ -161,11 +162,11 @@ class SqpStep:
         u_k = z_k[:m]
         grad_u, s_u = self._power.gradient_and_scale(u_k)
         s_a, s_q = self._s_alpha, self._s_slack
-        f = [g * s for g, s in zip(grad_u, s_u, strict=True)]
+        f = [g * s for g, s in zip(grad_u, s_u, strict=False)]
         pen = penalty_gradient(self.vessel, w, lin, bounds, self._escape) if w.rho else [0.0] * m
         f += [
             (tw * (a - ap) + p) * s
-            for tw, a, ap, p, s in zip(self._two_omega, lin.alpha, alpha_prev, pen, s_a, strict=True)
+            for tw, a, ap, p, s in zip(self._two_omega, lin.alpha, alpha_prev, pen, s_a, strict=False)
         ]
         f += [0.0, 0.0, 0.0]
         # Rows of (9): B(alpha_k) du + d(B u)/d(alpha) dalpha + s = tau - B(alpha_k) u_k, with idle
@@ -174,7 +175,7 @@ class SqpStep:
         d0, d1, d2 = [], [], []
         bu0 = bu1 = bu2 = 0.0
         for (b0, b1, b2), (e0, e1, e2), ui, su, fl, sa in zip(
-            lin.b, lin.db, u_k, s_u, self._u_floor, s_a, strict=True
+            lin.b, lin.db, u_k, s_u, self._u_floor, s_a, strict=False
         ):
             r0.append(b0 * su)
             r1.append(b1 * su)
@@ -190,10 +191,13 @@ class SqpStep:
         rows = [r0 + d0 + [q0, 0.0, 0.0], r1 + d1 + [0.0, q1, 0.0], r2 + d2 + [0.0, 0.0, q2]]
         b_eq = [tau[0] - bu0, tau[1] - bu1, tau[2] - bu2]
         scaling = s_u + s_a + s_q
-        lb = [(lo - z) / s for lo, z, s in zip(bounds.lo, z_k, scaling, strict=False)] + self._minus_inf
-        ub = [(hi - z) / s for hi, z, s in zip(bounds.hi, z_k, scaling, strict=False)] + self._inf
+        lo_x = [(lo - z) / s for lo, z, s in zip(bounds.lo, z_k, scaling, strict=False)]
+        hi_x = [(hi - z) / s for hi, z, s in zip(bounds.hi, z_k, scaling, strict=False)]
+        lower, upper = np.array(lo_x + self._minus_inf + b_eq), np.array(hi_x + self._inf + b_eq)
+        n = self._n
         problem = QPProblem(
-            h=self._ones, f=np.array(f), a_eq=np.array(rows), b_eq=np.array(b_eq), lb=np.array(lb), ub=np.array(ub)
+            h=self._ones, f=np.array(f), a_eq=np.array(rows), b_eq=lower[n:], lb=lower[:n], ub=upper[:n],
+            lower=lower, upper=upper,
         )
         return problem, scaling
 
@@ -205,5 +209,5 @@ class SqpStep:
         sol = self.backend.solve(problem)
         z = [zi + xi * si for zi, xi, si in zip(z_k, sol.x.tolist(), scaling, strict=False)] if sol.ok else z_k
         # The one place every limit is enforced: whatever the solver's tolerance, the result is inside.
-        z = [lo if zi < lo else hi if zi > hi else zi for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=True)]
+        z = [lo if zi < lo else hi if zi > hi else zi for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=False)]
         return StepResult(z=z, qp=sol)

@@ -23,6 +23,10 @@ class QPProblem:
     b_eq: Array  # (p,)
     lb: Array  # (n,)
     ub: Array  # (n,)
+    # Optional: the same bounds stacked for (x, A_eq x), i.e. (lb, b_eq) and (ub, b_eq), when the builder
+    # has them at hand (saves a backend that wants them so, DAQP, two concatenations a sample).
+    lower: Array | None = None
+    upper: Array | None = None
 
 
 @dataclass

@@ -40,11 +40,11 @@ class DaqpBackend:
         if problem.h is not self._h_src or problem.h.flags.writeable:
             # A read-only h passed again is the same h: keep its dense matrix.
             self._hess, self._h_src = np.diag(problem.h), problem.h
-        bu = np.concatenate([problem.ub, problem.b_eq])
-        bl = np.concatenate([problem.lb, problem.b_eq])
+        bu = problem.upper if problem.upper is not None else np.concatenate([problem.ub, problem.b_eq])
+        bl = problem.lower if problem.lower is not None else np.concatenate([problem.lb, problem.b_eq])
         x, _fval, exitflag, info = daqp.solve(
             self._hess, problem.f, problem.a_eq, bu, bl, self._sense, sing_tol=SING_TOL
         )
         # One sum is non-finite iff any entry is (a Python sum: cheaper than numpy's for a few entries).
         ok = exitflag == 1 and math.isfinite(sum(x.tolist()))
-        return QPSolution(x, ok, _EXIT.get(exitflag, f"exitflag {exitflag}"), info["iterations"])
+        return QPSolution(x, ok, _EXIT.get(exitflag) or f"exitflag {exitflag}", info["iterations"])
