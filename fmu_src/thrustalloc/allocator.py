@@ -44,7 +44,7 @@ _FALLBACK, _ALL_FAULTED = int(Status.SOLVER_FALLBACK), int(Status.ALL_FAULTED)
 _STATUS = [Status(i) for i in range(32)]  # every combination, looked up rather than constructed
 
 
-@dataclass
+@dataclass(slots=True)
 class Allocation:
     u: Array  # N
     alpha: Array  # rad
@@ -57,7 +57,7 @@ class Allocation:
     iterations: int  # QP iterations summed over SQP iterations
 
 
-@dataclass
+@dataclass(slots=True)
 class AllocatorState:
     """Everything that changes a later step: previous azimuths and thrusts, last accepted command."""
 

@@ -74,8 +74,7 @@ class _Recording:
 
 def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int = 20) -> dict[str, Any]:
     alloc = Allocator(vessel, backend=backend)
-    recorder = _Recording(alloc.backend)
-    alloc._sqp.backend = recorder  # noqa: SLF001 - the benchmark looks inside on purpose
+    plain, recorder = alloc.backend, _Recording(alloc.backend)
     times: list[float] = []
     kkt = 0.0  # largest KKT residual (relative) of the raw solution, on samples the solver reported solved
     rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
@@ -83,6 +82,8 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
     m = vessel.m
     for k, tk in enumerate(tau):
         recorder.record = k % accuracy_every == 0 and k > 0
+        # Wrapped only on accuracy samples, so the others are timed without the wrapper's call.
+        alloc._sqp.backend = recorder if recorder.record else plain  # noqa: SLF001 - looks inside on purpose
         if recorder.record:
             _, s = alloc.qp(tk)  # the scaling of the QP this step builds (same state, same command)
         t0 = time.perf_counter()

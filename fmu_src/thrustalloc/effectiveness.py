@@ -73,7 +73,7 @@ def manipulability_hessian(alpha: Array, x: Array, y: Array, h: float = 1e-6) ->
 Column = tuple[float, float, float]
 
 
-@dataclass
+@dataclass(slots=True)
 class Linearisation:
     """B(alpha), dB/d(alpha), det(B B^T), its gradient and tr(B B^T) at one alpha, in plain floats.
 

@@ -37,7 +37,7 @@ Array = NDArray[np.float64]
 ESCAPE_LOOKAHEAD = math.radians(10.0)  # how far ahead the escape compares candidate directions
 
 
-@dataclass
+@dataclass(slots=True)
 class SampleBounds:
     """Absolute bounds on z = (u, alpha) for one sample: limits, rates and faults already intersected."""
 
@@ -46,7 +46,7 @@ class SampleBounds:
     contain_state: bool = False  # the previous sample's z is known to lie within [lo, hi]
 
 
-@dataclass
+@dataclass(slots=True)
 class StepResult:
     z: list[float]  # (u, alpha), inside the sample's bounds
     qp: QPSolution

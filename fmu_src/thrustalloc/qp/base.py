@@ -15,7 +15,7 @@ from numpy.typing import NDArray
 Array = NDArray[np.float64]
 
 
-@dataclass
+@dataclass(slots=True)
 class QPProblem:
     h: Array  # (n,) diagonal of the Hessian, > 0
     f: Array  # (n,)
@@ -29,7 +29,7 @@ class QPProblem:
     upper: Array | None = None
 
 
-@dataclass
+@dataclass(slots=True)
 class QPSolution:
     x: Array
     ok: bool
