@@ -19,6 +19,26 @@ def paper_vessel() -> Vessel:
     return load_vessel()
 
 
+PAPER_FMU = "ThrustAllocator_paper_4azimuth.fmu"
+
+
+@pytest.fixture(scope="session")
+def vessel() -> Vessel:
+    return load_vessel()
+
+
+@pytest.fixture(scope="session")
+def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The paper vessel's FMU, built once per test session and shared by every FMU test module."""
+    from thrustalloc.fmu_build import build_fmu
+
+    out = tmp_path_factory.getbasetemp() / "fmu_paper"
+    path = out / PAPER_FMU
+    if not path.exists():
+        build_fmu(None, out)
+    return path
+
+
 def paper_dict() -> dict[str, Any]:
     """The paper vessel's file as a fresh dict, to be modified by a test."""
     return tomllib.loads(vessel_path(None).read_text(encoding="utf-8"))

@@ -5,19 +5,7 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import pytest
-
-from thrustalloc.fmu_build import build_fmu
 from thrustalloc.harness import bench_fmu_overhead
-
-
-@pytest.fixture(scope="session")
-def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.getbasetemp() / "fmu_paper"
-    path = out / "ThrustAllocator_paper_4azimuth.fmu"
-    if not path.exists():
-        build_fmu(None, out)
-    return path
 
 
 def test_bench_reports_both_sides_and_the_overhead(fmu_path: Path) -> None:

@@ -13,28 +13,12 @@ from xml.etree import ElementTree as ET
 import fmpy
 import numpy as np
 import pytest
-from conftest import paper_dict, to_toml
+from conftest import PAPER_FMU, paper_dict, to_toml
 from fmpy.validation import validate_fmu
 
 from thrustalloc import Vessel, load_vessel
 from thrustalloc.fmu_build import OSP_NS, add_arguments, build_fmu
 from thrustalloc.vessel import MODELS_DIR
-
-PAPER_FMU = "ThrustAllocator_paper_4azimuth.fmu"
-
-
-@pytest.fixture(scope="session")
-def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.getbasetemp() / "fmu_paper"
-    path = out / PAPER_FMU
-    if not path.exists():
-        build_fmu(None, out)
-    return path
-
-
-@pytest.fixture(scope="module")
-def vessel() -> Vessel:
-    return load_vessel()
 
 
 def test_fmpy_validate_finds_no_problems(fmu_path: Path) -> None:

@@ -14,8 +14,7 @@ import fmpy
 import numpy as np
 import pytest
 
-from thrustalloc import Vessel, load_vessel
-from thrustalloc.fmu_build import build_fmu
+from thrustalloc import Vessel
 from thrustalloc.harness import library_allocator
 
 libcosim_execution = pytest.importorskip("libcosimpy.CosimExecution")
@@ -23,22 +22,7 @@ from libcosimpy.CosimObserver import CosimObserver  # noqa: E402
 from libcosimpy.CosimSlave import CosimLocalSlave  # noqa: E402
 
 CosimExecution = libcosim_execution.CosimExecution
-PAPER_FMU = "ThrustAllocator_paper_4azimuth.fmu"
 NS_PER_S = 1_000_000_000
-
-
-@pytest.fixture(scope="session")
-def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.getbasetemp() / "fmu_paper"
-    path = out / PAPER_FMU
-    if not path.exists():
-        build_fmu(None, out)
-    return path
-
-
-@pytest.fixture(scope="module")
-def vessel() -> Vessel:
-    return load_vessel()
 
 
 def value_references(fmu: Path) -> dict[str, int]:

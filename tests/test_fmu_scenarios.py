@@ -12,26 +12,10 @@ import numpy as np
 import pytest
 from numpy.typing import NDArray
 
-from thrustalloc import Status, Vessel, load_vessel
-from thrustalloc.fmu_build import build_fmu
+from thrustalloc import Status, Vessel
 from thrustalloc.harness import FmuInstance, library_allocator, run_fmu, run_library, step_sizes
 
 Array = NDArray[np.float64]
-
-
-@pytest.fixture(scope="session")
-def fmu_path(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    # One build per session, shared by every FMU test module (same directory under the session temp).
-    out = tmp_path_factory.getbasetemp() / "fmu_paper"
-    path = out / "ThrustAllocator_paper_4azimuth.fmu"
-    if not path.exists():
-        build_fmu(None, out)
-    return path
-
-
-@pytest.fixture(scope="module")
-def vessel() -> Vessel:
-    return load_vessel()
 
 
 def assert_within_limits(
