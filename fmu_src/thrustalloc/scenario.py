@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -11,7 +10,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from .vessel import MODELS_DIR, Vessel, VesselError
+from .vessel import MODELS_DIR, Fields, Vessel, VesselError, read_toml
 
 Array = NDArray[np.float64]
 PAPER_SCENARIO = "paper_section5"
@@ -52,20 +51,11 @@ class Scenario:
 def load_scenario(name_or_path: str | Path | None = None) -> Scenario:
     p = Path(name_or_path or PAPER_SCENARIO)
     path = p if p.suffix == ".toml" or p.exists() else MODELS_DIR / "scenarios" / f"{p.name}.toml"
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except OSError as exc:
-        raise VesselError(f"{path}: cannot read scenario file: {exc.strerror or exc}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise VesselError(f"{path}: not valid TOML: {exc}") from exc
+    data = read_toml(path, "scenario")
+    fields = Fields(str(path))
 
     def num(table: dict[str, Any], key: str, prefix: str = "", positive: bool = False) -> float:
-        v = table.get(key)
-        if isinstance(v, bool) or not isinstance(v, int | float) or not math.isfinite(v):
-            raise VesselError(f"{path}: {prefix}{key}: must be a finite number, got {v!r}")
-        if positive and v <= 0:
-            raise VesselError(f"{path}: {prefix}{key}: must be > 0, got {v!r}")
-        return float(v)
+        return fields.number(table, key, prefix=prefix, positive=positive)
 
     def table(key: str) -> dict[str, Any]:
         v = data.get(key)
@@ -77,12 +67,9 @@ def load_scenario(name_or_path: str | Path | None = None) -> Scenario:
     shape = yaw.get("shape", "sine")
     if shape not in ("sine", "half_sine"):
         raise VesselError(f"{path}: yaw.shape: must be 'sine' or 'half_sine', got {shape!r}")
-    name, vessel = data.get("name"), data.get("vessel")
-    if not isinstance(name, str) or not isinstance(vessel, str):
-        raise VesselError(f"{path}: name/vessel: must be strings")
     return Scenario(
-        name=name,
-        vessel=vessel,
+        name=fields.string(data, "name"),
+        vessel=fields.string(data, "vessel"),
         duration=num(data, "duration", positive=True),
         surge_fraction=num(data, "surge_fraction"),
         sway=num(data, "sway"),

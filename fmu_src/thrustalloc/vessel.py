@@ -116,19 +116,23 @@ def vessel_path(name_or_path: str | Path | None) -> Path:
 
 def load_vessel(name_or_path: str | Path | None = None) -> Vessel:
     path = vessel_path(name_or_path)
+    return parse_vessel(read_toml(path, "vessel"), source=str(path))
+
+
+def read_toml(path: Path, what: str) -> dict[str, Any]:
+    """A models/ data file as a dict, or VesselError naming the file."""
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise VesselError(f"{path}: cannot read vessel file: {exc.strerror or exc}") from exc
+        raise VesselError(f"{path}: cannot read {what} file: {exc.strerror or exc}") from exc
     try:
-        data = tomllib.loads(text)
+        return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise VesselError(f"{path}: not valid TOML: {exc}") from exc
-    return parse_vessel(data, source=str(path))
 
 
 def parse_vessel(data: dict[str, Any], source: str = "<memory>") -> Vessel:
-    ctx = _Ctx(source)
+    ctx = Fields(source)
     name = ctx.string(data, "name")
     description = ctx.string(data, "description", default="")
     sample_time = ctx.number(data, "sample_time", positive=True)
@@ -167,7 +171,7 @@ _THRUSTER_KEYS = {
 }
 
 
-def _parse_thruster(ctx: _Ctx, t: Any, i: int) -> Thruster:
+def _parse_thruster(ctx: Fields, t: Any, i: int) -> Thruster:
     p = f"thruster[{i + 1}]."
     if not isinstance(t, dict):
         raise ctx.error(p[:-1], "must be a table")
@@ -217,7 +221,7 @@ def _parse_thruster(ctx: _Ctx, t: Any, i: int) -> Thruster:
     )
 
 
-def _check_unknown(ctx: _Ctx, table: dict[str, Any], known: set[str], prefix: str) -> None:
+def _check_unknown(ctx: Fields, table: dict[str, Any], known: set[str], prefix: str) -> None:
     unknown = sorted(set(table) - known)
     if unknown:
         raise ctx.error(prefix + unknown[0], f"unknown field (known: {', '.join(sorted(known))})")
@@ -226,7 +230,9 @@ def _check_unknown(ctx: _Ctx, table: dict[str, Any], known: set[str], prefix: st
 _MISSING = object()
 
 
-class _Ctx:
+class Fields:
+    """Typed field access for one data file: every error names the file and the field."""
+
     def __init__(self, source: str) -> None:
         self.source = source
 
