@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import io
+import math
 import sys
 import zipfile
 from contextlib import redirect_stdout
@@ -37,7 +38,7 @@ def test_build_is_deterministic(tmp_path: Path, fmu_path: Path) -> None:
 
 def test_guid_follows_the_inputs(tmp_path: Path, fmu_path: Path) -> None:
     data = paper_dict()
-    data["thruster"][0]["u_max"] = 90000.0
+    data["thruster"][0]["u_max_N"] = 90000.0
     f = tmp_path / "paper_4azimuth.toml"  # same name, other content
     f.write_text(to_toml(data), encoding="utf-8")
     other = build_fmu(f, tmp_path / "out")
@@ -160,11 +161,64 @@ def test_console_command(tmp_path: Path) -> None:
 
 @pytest.mark.parametrize("vessel_file", sorted((MODELS_DIR / "vessels").glob("*.toml")), ids=lambda p: p.stem)
 def test_every_vessel_in_models_builds_a_valid_fmu(tmp_path: Path, vessel_file: Path) -> None:
+    """One fault input and one thrust and azimuth output per thruster; a full-circle azimuth's output says
+    it is wrapped, and its sector parameters are the full circle."""
     res = build_fmu(vessel_file, tmp_path)
     assert validate_fmu(str(res.fmu)) == []
     md = fmpy.read_model_description(str(res.fmu))
-    m = load_vessel(vessel_file).m
-    assert sum(v.name.endswith("].fault") for v in md.modelVariables) == m
+    vessel = load_vessel(vessel_file)
+    by_name = {v.name: v for v in md.modelVariables}
+    outputs = [v.name for v in md.modelVariables if v.causality == "output"]
+    for kind in ("fault", "thrust", "azimuth"):
+        assert sum(v.name.endswith(f"].{kind}") for v in md.modelVariables) == vessel.m, kind
+    for i, t in enumerate(vessel.thrusters):
+        p = f"thruster[{i + 1}]."
+        assert {p + "thrust", p + "azimuth"} <= set(outputs)
+        azimuth = by_name[p + "azimuth"]
+        assert ("wrapped to (-180, 180] deg" in azimuth.description) == t.full_circle, azimuth.description
+        if t.full_circle:
+            assert (float(by_name[p + "azimuthMin"].start), float(by_name[p + "azimuthMax"].start)) == (
+                -math.pi, math.pi)
+            assert -math.pi < float(by_name[p + "azimuthInit"].start) <= math.pi
+
+
+def _bad_vessel(tmp_path: Path) -> Path:
+    data = paper_dict()
+    data["thruster"][1]["x_m"] = 1e300
+    f = tmp_path / "bad_vessel.toml"
+    f.write_text(to_toml(data), encoding="utf-8")
+    return f
+
+
+def test_cli_bad_vessel_file_is_one_line_error(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    bad = _bad_vessel(tmp_path)
+    parser = argparse.ArgumentParser()
+    add_arguments(parser)
+    args = parser.parse_args([str(bad), "-o", str(tmp_path / "out")])
+    with pytest.raises(SystemExit) as exc:
+        args.run(args)
+    assert exc.value.code == f"thrustalloc build-fmu: error: {bad}: thruster[2].x_m: must be in [-1000, 1000] m, " \
+        "got 1e+300 m"
+    assert not (tmp_path / "out").exists()
+
+
+@pytest.mark.parametrize("content", [None, b"\x89PNG\r\n\x1a\n\x00\x00binary"], ids=["bad value", "binary file"])
+def test_console_command_with_a_bad_vessel_file(tmp_path: Path, content: bytes | None) -> None:
+    """`thrustalloc build-fmu BAD_FILE`: exit status 1, the one-line message on stderr, no traceback."""
+    import subprocess
+
+    bad = _bad_vessel(tmp_path)
+    if content is not None:
+        bad.write_bytes(content)
+    res = subprocess.run([sys.executable, "-m", "thrustalloc.cli", "build-fmu", str(bad), "-o", str(tmp_path)],
+                         capture_output=True, text=True, timeout=120)
+    assert res.returncode == 1
+    assert res.stdout == ""
+    lines = res.stderr.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in res.stderr, res.stderr
+    assert lines[0].startswith(f"thrustalloc build-fmu: error: {bad}: ")
 
 
 def test_other_layout_with_a_fixed_thruster(tmp_path: Path) -> None:
@@ -172,8 +226,8 @@ def test_other_layout_with_a_fixed_thruster(tmp_path: Path) -> None:
     data = paper_dict()
     data["name"] = "three_with_tunnel"
     data["thruster"] = data["thruster"][:2] + [{
-        "name": "tunnel", "type": "fixed", "x": 15.0, "y": 0.0, "u_min": -3e4, "u_max": 3e4,
-        "alpha_deg": 90.0, "k": 0.02}]
+        "name": "tunnel", "type": "fixed", "x_m": 15.0, "y_m": 0.0, "u_min_N": -3e4, "u_max_N": 3e4,
+        "alpha_deg": 90.0, "k_W_per_N1_5": 0.02}]
     f = tmp_path / "three_with_tunnel.toml"
     f.write_text(to_toml(data), encoding="utf-8")
     res = build_fmu(f, tmp_path / "out")

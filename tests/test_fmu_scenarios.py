@@ -342,7 +342,9 @@ def test_fixed_parameters_cannot_change_after_initialization(fmu_path: Path, ves
 
 def test_invalid_fixed_parameters_are_refused_with_the_reason(fmu_path: Path, vessel: Vessel) -> None:
     with FmuInstance(fmu_path, "badfixed", params={"thruster[1].thrustMin": 2e5}) as inst:
-        assert any(s == 3 and "thruster[1].thrustMin must be <= thrustMax" in msg for s, _c, msg in inst.logs)
+        # The vessel file's rule, named by the FMI parameter.
+        assert any(s == 3 and "thruster[1].thrustMin: must be <= the upper thrust limit" in msg
+                   for s, _c, msg in inst.logs)
         assert inst.get("thruster[1].thrustMin") == vessel.u_min[0]  # what is read is what is used
         assert inst.step([2e4, 0.0, 0.0]) == 0
         assert np.all(inst.outputs()["u"] <= vessel.u_max)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import re
 from pathlib import Path
 
 import can
@@ -145,13 +146,41 @@ def test_wider_vessel_needs_wider_dbc(tmp_path: Path) -> None:
 
     d = paper_dict()
     for t in d["thruster"]:
-        t["u_max"] = 400000.0
+        t["u_max_N"] = 400000.0
     st_ = LibraryStepper(load_vessel(write_vessel(tmp_path, d)))
     with pytest.raises(DbcError, match="cannot represent the vessel's limits"):
         Codec.load(DEFAULT_DBC, 4).check_vessel(*st_.limits())
     wide = tmp_path / "wide.dbc"
     wide.write_text(proto.generate(4, proto.Scales(thrust_range=450000.0, thrust=20.0)))
     Codec.load(wide, 4).check_vessel(*st_.limits())
+
+
+def test_dbc_carries_full_circle_azimuths() -> None:
+    """A full-circle azimuth's limits (-pi, pi] fit the Azimuth signal, which says how it is wrapped."""
+    from thrustalloc.vessel import load_vessel
+    from thrustalloc_gateway.stepper import LibraryStepper
+
+    st_ = LibraryStepper(load_vessel("psv_2azi_2tunnel"))
+    u_min, u_max, a_min, a_max = st_.limits()
+    assert (a_min[0], a_max[0]) == (-math.pi, math.pi)
+    Codec.load(DEFAULT_DBC, 4).check_vessel(u_min, u_max, a_min, a_max)
+    db = cantools.database.load_file(str(DEFAULT_DBC))
+    assert isinstance(db, cantools.database.can.Database)
+    for i in range(1, proto.MAX_THRUSTERS + 1):
+        comment = db.get_message_by_name(f"ThrusterSetpoint{i}").get_signal_by_name("Azimuth").comment
+        assert comment is not None and "wrapped to (-180, 180] deg" in comment
+
+
+def test_drillship_needs_a_wider_thrust_signal(tmp_path: Path) -> None:
+    from thrustalloc.vessel import load_vessel
+    from thrustalloc_gateway.stepper import LibraryStepper
+
+    limits = LibraryStepper(load_vessel("drillship_6azi")).limits()
+    with pytest.raises(DbcError, match=r"ThrusterSetpoint1\.Thrust spans \[-320000, 320000\] N"):
+        Codec.load(DEFAULT_DBC, 6).check_vessel(*limits)
+    wide = tmp_path / "drillship.dbc"
+    wide.write_text(proto.generate(6, proto.Scales(thrust_range=800000.0, thrust=25.0)))
+    Codec.load(wide, 6).check_vessel(*limits)
 
 
 @settings(max_examples=300, deadline=None)
@@ -230,6 +259,13 @@ def test_config_paths_relative_to_file_and_overrides(tmp_path: Path) -> None:
         cfg.with_overrides(min_interval=0.0)
     with pytest.raises(ConfigError, match="cannot read"):
         load_config(tmp_path / "missing.toml")
+
+
+def test_config_not_utf8_names_the_file(tmp_path: Path) -> None:
+    path = tmp_path / "gw.toml"
+    path.write_bytes(b"vessel = '\xff\xfe'\n")
+    with pytest.raises(ConfigError, match=rf"^{re.escape(str(path))}: not a UTF-8 text file \(.*\)$"):
+        load_config(path)
 
 
 def test_bus_config_precedence(monkeypatch: pytest.MonkeyPatch, tmp_path: Path) -> None:

@@ -21,7 +21,7 @@ from pathlib import Path
 from xml.etree import ElementTree as ET
 
 from .fmu_slave import VESSEL_RESOURCE, Var, interface, model_name
-from .vessel import MODELS_DIR, Vessel, load_vessel, vessel_path
+from .vessel import MODELS_DIR, Vessel, VesselError, load_vessel, vessel_path
 
 ENTRY_MODULE = "thrustalloc_fmu"  # unique: pythonfmu FMUs share one interpreter's sys.modules
 OSP_NS = "https://open-simulation-platform.com/OspModelDescription/1.0.0"
@@ -323,7 +323,11 @@ def _run(args: argparse.Namespace) -> int:
         raise SystemExit("build-fmu: give a vessel file or --all, not both")
     files = sorted((MODELS_DIR / "vessels").glob("*.toml")) if args.all else [args.vessel_file]
     for f in files:
-        print(build_fmu(f, args.output).fmu)
+        try:
+            print(build_fmu(f, args.output).fmu)
+        except VesselError as exc:
+            # The message names file and field; a traceback would only hide it.
+            raise SystemExit(f"thrustalloc build-fmu: error: {exc}") from None
     return 0
 
 

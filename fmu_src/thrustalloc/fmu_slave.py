@@ -15,7 +15,7 @@ import json
 import math
 import traceback
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal, TypeVar
 
@@ -25,7 +25,7 @@ from pythonfmu.fmi2slave import Fmi2Slave
 from pythonfmu.variables import Boolean, Integer, Real, ScalarVariable
 
 from .allocator import Allocation, Allocator, AllocatorState, Status
-from .vessel import Vessel, load_vessel
+from .vessel import FieldError, Thruster, Vessel, VesselError, Weights, load_vessel
 
 VESSEL_RESOURCE = "vessel.toml"
 STATE_MAGIC = "thrustalloc-fmu-state"
@@ -71,6 +71,14 @@ THRUSTER_PARAMS: tuple[tuple[str, str, str, str | None, str], ...] = (
     ("azimuthInit", "alpha_init", "rad", "deg", "initial azimuth (clipped to the sector)"),
     ("thrustInit", "u_init", "N", None, "initial thrust (clipped to the limits)"),
 )
+_PARAM_OF_ATTR = {attr: name for name, attr, *_ in THRUSTER_PARAMS}
+# Appended to the azimuth variables of a full-circle azimuth (no end stops, the allocator wraps its angle).
+_FULL_CIRCLE_TEXT = {
+    "azimuth": "; full-circle azimuth: wrapped to (-180, 180] deg",
+    "azimuthMin": " (full circle: -180 deg, no end stop)",
+    "azimuthMax": " (full circle: 180 deg, no end stop)",
+    "azimuthInit": " (full circle: wrapped to (-180, 180] deg)",
+}
 
 
 def interface(vessel: Vessel) -> list[Var]:
@@ -91,7 +99,8 @@ def interface(vessel: Vessel) -> list[Var]:
                        f"Thrust command of thruster {i + 1} ({t.name})", ("thrust", i), unit="N",
                        initial_deps=(p + "thrustInit", p + "thrustMin", p + "thrustMax")))
         out.append(Var(p + "azimuth", "Real", "output", "continuous",
-                       f"Azimuth command of thruster {i + 1} ({t.name})", ("azimuth", i), unit="rad",
+                       f"Azimuth command of thruster {i + 1} ({t.name}){_full_circle_text(t, 'azimuth')}",
+                       ("azimuth", i), unit="rad",
                        display_unit="deg",
                        initial_deps=(p + "azimuthInit", p + "azimuthMin", p + "azimuthMax")))
     for j, ax in enumerate(AXES):
@@ -116,7 +125,8 @@ def interface(vessel: Vessel) -> list[Var]:
     for i, t in enumerate(vessel.thrusters):
         for pname, attr, unit, disp, text in THRUSTER_PARAMS:
             out.append(Var(f"thruster[{i + 1}].{pname}", "Real", "parameter", "fixed",
-                           f"Thruster {i + 1} ({t.name}, {t.kind}): {text}", (pname, i), unit=unit,
+                           f"Thruster {i + 1} ({t.name}, {t.kind}): {text}{_full_circle_text(t, pname)}",
+                           (pname, i), unit=unit,
                            display_unit=disp, start=float(getattr(vessel, attr)[i])))
     for j in range(3):
         out.append(Var(f"weights.Q[{j + 1}]", "Real", "parameter", "tunable",
@@ -136,6 +146,10 @@ def interface(vessel: Vessel) -> list[Var]:
                    "Thrust below which the power's curvature is taken as constant (> 0)",
                    ("power_smoothing", 0), unit="N", start=float(w.power_smoothing)))
     return out
+
+
+def _full_circle_text(t: Thruster, variable: str) -> str:
+    return _FULL_CIRCLE_TEXT.get(variable, "") if t.full_circle else ""
 
 
 _OUTPUT_FIELDS = ("thrust", "azimuth", "achieved", "slack", "power", "det", "status", "iterations")
@@ -415,59 +429,53 @@ class ThrustAllocatorSlave(Fmi2Slave):
         return float(self._values[self._by_key[name, i]])
 
     def _vessel_from_parameters(self) -> Vessel:
-        """The file's vessel with the fixed parameters as set by the host (validated here: the file's
-        values were validated by the loader)."""
+        """The file's vessel with the fixed parameters as set by the host, held to the vessel file's rules
+        (Thruster, Vessel); initial thrust and azimuth are clipped into the limits, as documented."""
         fv = self.file_vessel
-        thrusters = []
-        problems = []
-        for i, t in enumerate(fv.thrusters):
-            p = {name: self._param(name, i) for name, *_ in THRUSTER_PARAMS}
-            label = f"thruster[{i + 1}]"
-            bad = [n for n, x in p.items() if not math.isfinite(x)]
-            if bad:
-                problems.append(f"{label}.{bad[0]} must be finite")
-            elif not p["thrustMin"] <= p["thrustMax"]:
-                problems.append(f"{label}.thrustMin must be <= thrustMax")
-            elif not p["azimuthMin"] <= p["azimuthMax"]:
-                problems.append(f"{label}.azimuthMin must be <= azimuthMax")
-            elif not (p["azimuthRateMax"] >= 0 and p["powerCoefficient"] > 0):
-                problems.append(f"{label}: azimuthRateMax must be >= 0 and powerCoefficient > 0")
-            thrusters.append(replace(
-                t, x=p["x"], y=p["y"], u_min=p["thrustMin"], u_max=p["thrustMax"], alpha_min=p["azimuthMin"],
-                alpha_max=p["azimuthMax"], rate_max=p["azimuthRateMax"], k=p["powerCoefficient"],
-                alpha_init=p["azimuthInit"], u_init=p["thrustInit"],
-            ))
-        if problems:
+        try:
+            thrusters = tuple(self._thruster_from_parameters(i, t) for i, t in enumerate(fv.thrusters))
+            vessel = fv if thrusters == fv.thrusters else Vessel(
+                fv.name, fv.description, fv.sample_time, thrusters, fv.weights, fv.source)
+        except VesselError as exc:
             # Not fatal (see _never_raise): the vessel file's values, shown in the variables too.
-            self.log("invalid fixed parameters: " + "; ".join(problems) + "; using the vessel file's values "
-                     "for all fixed parameters", Fmi2Status.error)
+            self.log(f"invalid fixed parameters: {exc}; using the vessel file's values for all fixed "
+                     "parameters", Fmi2Status.error)
             for vr in self._fixed_vrs:
                 self._values[vr] = _initial_value(self.variables[vr])
             return fv
-        new = tuple(thrusters)
-        if new == fv.thrusters:
-            return fv
-        return Vessel(fv.name, fv.description, fv.sample_time, new, fv.weights, fv.source)
+        if any(t.u_init != self._param("thrustInit", i) or t.alpha_init != self._param("azimuthInit", i)
+               for i, t in enumerate(thrusters)):
+            self.log("initial azimuths/thrusts outside the limits were clipped to them (full-circle azimuths: "
+                     "wrapped)", Fmi2Status.warning)
+        return vessel
+
+    def _thruster_from_parameters(self, i: int, t: Thruster) -> Thruster:
+        """Thruster i with the host's parameters (full_circle, name and type kept from the file); a bad
+        value is named by its FMI parameter."""
+        values = {attr: self._param(name, i) for name, attr, *_ in THRUSTER_PARAMS}
+        try:
+            return t.with_parameters(**values)
+        except FieldError as exc:
+            raise VesselError(f"thruster[{i + 1}].{_PARAM_OF_ATTR.get(exc.attr, exc.attr)}: {exc.detail}") from None
 
     def _apply_weights(self, initial: bool = False) -> None:
         m = self.vessel.m
         q = tuple(self._param("Q", j) for j in range(3))
         omega = tuple(self._param("omega", i) for i in range(m))
         rho, eps, smooth = self._param("rho", 0), self._param("epsilon", 0), self._param("power_smoothing", 0)
-        ok = (all(math.isfinite(x) and x > 0 for x in (*q, *omega, eps, smooth))
-              and math.isfinite(rho) and rho >= 0)
         self._weights_dirty = False
-        if not ok:
+        try:
+            # The vessel file's rules, including those against the thrusters (Vessel).
+            new = self.vessel.with_weights(Weights((q[0], q[1], q[2]), omega, rho, eps, smooth)).weights
+        except VesselError as exc:
             # Keep the weights in use and show them in the variables, so what is read is what is used.
             w = self.allocator.weights
-            self.log(f"invalid weights (Q={q}, omega={omega}, rho={rho}, epsilon={eps}, powerSmoothing="
-                     f"{smooth}): need finite Q, omega, epsilon, powerSmoothing > 0 and rho >= 0; keeping "
-                     "the previous weights", Fmi2Status.error)
+            self.log(f"invalid weights ({exc}); keeping the previous weights", Fmi2Status.error)
             self._write_weights(w.Q, w.omega, w.rho, w.epsilon, w.power_smoothing)
             return
-        w = self.allocator.weights
-        if (q, omega, rho, eps, smooth) != (w.Q, w.omega, w.rho, w.epsilon, w.power_smoothing) or initial:
-            self.allocator.set_weights(Q=q, omega=omega, rho=rho, epsilon=eps, power_smoothing=smooth)
+        if new != self.allocator.weights or initial:
+            self.allocator.set_weights(Q=new.Q, omega=new.omega, rho=new.rho, epsilon=new.epsilon,
+                                       power_smoothing=new.power_smoothing)
 
     def _write_weights(
         self, q: Sequence[float], omega: Sequence[float], rho: float, eps: float, smooth: float
@@ -480,11 +488,9 @@ class ThrustAllocatorSlave(Fmi2Slave):
         v[k["rho", 0]], v[k["epsilon", 0]], v[k["power_smoothing", 0]] = float(rho), float(eps), float(smooth)
 
     def _reset_allocator(self) -> None:
+        # The vessel's initial point is inside its limits (clipped in _vessel_from_parameters).
         ves = self.vessel
         self.allocator.reset(alpha=ves.alpha_init, u=ves.u_init)
-        st = self.allocator.get_state()
-        if not (np.array_equal(st.alpha, ves.alpha_init) and np.array_equal(st.u, ves.u_init)):
-            self.log("initial azimuths/thrusts outside the limits were clipped to them", Fmi2Status.warning)
         self._write_initial_outputs()
 
     def _write_initial_outputs(self) -> None:

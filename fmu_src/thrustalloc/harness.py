@@ -19,7 +19,6 @@ import statistics
 import tempfile
 import time as _time
 from collections.abc import Mapping
-from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -75,22 +74,24 @@ _WEIGHT_ATTR = {"rho": "rho", "epsilon": "epsilon", "powerSmoothing": "power_smo
 def library_allocator(vessel: Vessel, params: Params | None = None) -> Allocator:
     """An Allocator configured as the FMU is by the same FMI parameter names (and initialised)."""
     params = dict(params or {})
-    thrusters = list(vessel.thrusters)
+    changes: dict[int, dict[str, float]] = {}
     q, omega = list(vessel.weights.Q), list(vessel.weights.omega)
     scalars: dict[str, float] = {}
     for name, value in params.items():
         if mt := re.fullmatch(r"thruster\[(\d+)\]\.(\w+)", name):
             i, field = int(mt[1]) - 1, mt[2]
-            changes: dict[str, Any] = {_THRUSTER_ATTR[field]: float(value)}
-            thrusters[i] = replace(thrusters[i], **changes)
+            changes.setdefault(i, {})[_THRUSTER_ATTR[field]] = float(value)
         elif mq := re.fullmatch(r"weights\.(Q|omega)\[(\d+)\]", name):
             (q if mq[1] == "Q" else omega)[int(mq[2]) - 1] = float(value)
         elif mw := re.fullmatch(r"weights\.(\w+)", name):
             scalars[_WEIGHT_ATTR[mw[1]]] = float(value)
         else:
             raise KeyError(f"not a parameter of the FMU: {name}")
-    ves = Vessel(vessel.name, vessel.description, vessel.sample_time, tuple(thrusters), vessel.weights,
-                 vessel.source) if tuple(thrusters) != vessel.thrusters else vessel
+    # All of a thruster's parameters at once, as the FMU applies them (the initial point clipped into the
+    # new limits).
+    thrusters = tuple(t.with_parameters(**changes[i]) if i in changes else t for i, t in enumerate(vessel.thrusters))
+    ves = Vessel(vessel.name, vessel.description, vessel.sample_time, thrusters, vessel.weights,
+                 vessel.source) if thrusters != vessel.thrusters else vessel
     alloc = Allocator(ves)
     alloc.set_weights(Q=(q[0], q[1], q[2]), omega=tuple(omega), **scalars)
     alloc.reset(alpha=ves.alpha_init, u=ves.u_init)

@@ -1,7 +1,13 @@
 """Vessel definitions: thruster layout, limits, weights and sample time, loaded from TOML and validated.
 
 One representation of a vessel, loaded once. Angles are degrees in the file (what people write) and
-radians in memory (what the maths uses). Every error names the file and the field.
+radians in memory (what the maths uses); file keys carry their unit (`u_max_N`), attributes do not
+(`u_max`). The file format, every bound and the reasons for them: models/vessels/README.md.
+
+One place per rule: `Thruster`, `Weights` and `Vessel` check their own values in `__post_init__`, so an
+object built in code is held to the same rules as a file, and raise `FieldError` naming the attribute.
+The file parser only checks TOML types and which keys apply, maps keys to attributes, and re-raises a
+`FieldError` as "<file>: <table>.<key>: <reason>".
 """
 
 from __future__ import annotations
@@ -11,7 +17,7 @@ import os
 import tomllib
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -22,13 +28,84 @@ Array = NDArray[np.float64]
 MODELS_DIR = Path(os.environ.get("THRUSTALLOC_MODELS", Path(__file__).resolve().parents[2] / "models"))
 PAPER_VESSEL = "paper_4azimuth"
 
+KINDS = ("azimuth", "fixed")
+TWO_PI = 2.0 * math.pi
+# Plausibility bounds. Each is far outside any real vessel, so what it rejects is a typing or unit
+# error (1e300 m, MN typed as N), which would otherwise reach the QP as overflow or a singular matrix.
+MAX_POSITION = 1000.0  # m, |x| and |y|: twice the longest ship afloat
+MAX_THRUST = 1.0e8  # N, |u_min| and |u_max|: ~60 times the largest thrusters built (~1.5 MN)
+MAX_ANGLE = 2.0 * TWO_PI  # rad (720 deg): a sector may be written in the next turn (90..450), not further
+MAX_RATE = TWO_PI  # rad/s (360 deg/s) azimuth rate; real ones are 1-30 deg/s
+MAX_K = 10.0  # W/N^1.5: a 2.5 cm propeller at 10 % efficiency; real thrusters have 0.003-0.05
+MAX_SAMPLE_TIME = 10.0  # s: an allocation slower than this is not thrust allocation
+# Any weight: the library's are 1e3..1e9; far beyond, the weighted terms dwarf the power term (curvature
+# ~1e-4 W/N^2) by more than double precision resolves (1e16), and the criterion no longer sees power.
+MAX_WEIGHT = 1.0e15
+# A sector this close to 360 deg is the full circle: a0..a0 + 360 typed in degrees loses a few ulps.
+FULL_CIRCLE_TOL = math.radians(1e-9)
+DEG = 180.0 / math.pi
+
 
 class VesselError(ValueError):
     """A vessel file is missing a field or has a bad value; the message names file and field."""
 
 
+class FieldError(VesselError):
+    """A bad value of one attribute of a Thruster, Weights or Vessel ("thruster 'bow': u_max: ...");
+    `attr` and `detail` let the file parser name the file's key instead."""
+
+    def __init__(self, owner: str, attr: str, detail: str) -> None:
+        super().__init__(f"{owner}: {attr}: {detail}")
+        self.attr = attr
+        self.detail = detail
+
+
+def wrap_angle(a: float) -> float:
+    """a in (-pi, pi]: where a full-circle azimuth's angles live."""
+    w = math.remainder(a, TWO_PI)
+    return w + TWO_PI if w <= -math.pi else w
+
+
+def _g(x: float) -> str:
+    """Short for messages (1e+08, not 100000000), exact enough to see why a value failed."""
+    short = f"{x:.6g}"
+    return short if float(short) == x else f"{x:.9g}"
+
+
+class _Checks:
+    """Value checks for one object; each failure is a FieldError naming the object and the attribute."""
+
+    def __init__(self, owner: str) -> None:
+        self.owner = owner
+
+    def fail(self, attr: str, detail: str) -> FieldError:
+        return FieldError(self.owner, attr, detail)
+
+    def text(self, attr: str, v: object, empty: bool = False) -> None:
+        if not isinstance(v, str) or (not empty and not v.strip()):
+            raise self.fail(attr, f"must be a {'' if empty else 'non-empty '}string, got {v!r}")
+
+    def within(
+        self, attr: str, v: object, lo: float, hi: float, unit: str, *, open_lo: bool = False,
+        show: float = 1.0, item: str = "", note: str = "", infinite_ok: bool = False,
+    ) -> None:
+        """lo <= v <= hi (lo < v with open_lo; hi may be inf with infinite_ok); `show` scales the numbers
+        to the unit shown (DEG for angles), `item` names an entry of a list, `note` says what the range is."""
+        what = f"{item}: " if item else ""
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.fail(attr, f"{what}must be a number, got {v!r}")
+        if math.isnan(v) or (math.isinf(v) and not (infinite_ok and v > 0)):
+            raise self.fail(attr, f"{what}must be finite, got {v!r}")
+        if (v <= lo if open_lo else v < lo) or v > hi:
+            bound = f"{'(' if open_lo else '['}{_g(lo * show)}, {_g(hi * show)}]"
+            raise self.fail(attr, f"{what}must be in {bound} {unit}{note}, got {_g(v * show)} {unit}")
+
+
 @dataclass(frozen=True)
 class Thruster:
+    """One thruster. Validated on construction (models/vessels/README.md gives the rules); an azimuth whose
+    sector spans 360 deg is stored as full circle: alpha in [-pi, pi], alpha_init wrapped to (-pi, pi]."""
+
     name: str
     kind: str  # "azimuth" or "fixed" (tunnel thruster, main propeller without rudder)
     x: float  # m, forward
@@ -42,11 +119,95 @@ class Thruster:
     alpha_init: float  # rad
     u_init: float  # N
     thrust_rate_max: float = math.inf  # N/s, optional
+    full_circle: bool = False  # azimuth without end stops (turns either way round)
+
+    def __post_init__(self) -> None:
+        c = _Checks(f"thruster {self.name!r}")
+        c.text("name", self.name)
+        if self.kind not in KINDS:
+            raise c.fail("kind", f"must be 'azimuth' or 'fixed', got {self.kind!r}")
+        if not isinstance(self.full_circle, bool):
+            raise c.fail("full_circle", f"must be True or False, got {self.full_circle!r}")
+        self._check_position_and_power(c)
+        self._check_thrust(c)
+        if self.kind == "fixed":
+            self._check_fixed(c)
+        else:
+            self._check_azimuth(c)
+
+    def with_parameters(self, **values: float) -> Thruster:
+        """This thruster with new values, its initial thrust and (sector) azimuth clipped into the new
+        limits: how the FMU treats its fixed parameters (their descriptions say "clipped"), shared with the
+        harness that mirrors it. A full-circle azimuth's initial angle is wrapped by the constructor."""
+
+        def get(attr: str) -> float:
+            return float(values.get(attr, getattr(self, attr)))
+
+        values["u_init"] = min(max(get("u_init"), get("u_min")), get("u_max"))
+        if not self.full_circle:
+            values["alpha_init"] = min(max(get("alpha_init"), get("alpha_min")), get("alpha_max"))
+        return replace(self, **values)  # type: ignore[arg-type]
+
+    def _check_position_and_power(self, c: _Checks) -> None:
+        c.within("x", self.x, -MAX_POSITION, MAX_POSITION, "m")
+        c.within("y", self.y, -MAX_POSITION, MAX_POSITION, "m")
+        c.within("k", self.k, 0.0, MAX_K, "W/N^1.5", open_lo=True)
+
+    def _check_thrust(self, c: _Checks) -> None:
+        c.within("u_min", self.u_min, -MAX_THRUST, MAX_THRUST, "N")
+        c.within("u_max", self.u_max, -MAX_THRUST, MAX_THRUST, "N")
+        if self.u_min > self.u_max:
+            raise c.fail("u_min", f"must be <= the upper thrust limit ({_g(self.u_max)} N), got {_g(self.u_min)} N")
+        if not (self.u_max > 0 or self.u_min < 0):
+            raise c.fail("u_max", f"the thruster must be able to give thrust: need an upper limit > 0 or a lower "
+                         f"limit < 0, got [{_g(self.u_min)}, {_g(self.u_max)}] N")
+        c.within("u_init", self.u_init, self.u_min, self.u_max, "N", note=" (the thrust limits)")
+        c.within("thrust_rate_max", self.thrust_rate_max, 0.0, math.inf, "N/s", open_lo=True, infinite_ok=True)
+
+    def _check_fixed(self, c: _Checks) -> None:
+        c.within("alpha_min", self.alpha_min, -MAX_ANGLE, MAX_ANGLE, "deg", show=DEG)
+        a = _g(self.alpha_min * DEG)
+        fixed = f"a fixed thruster points one way ({a} deg) and does not turn"
+        if self.full_circle:
+            raise c.fail("full_circle", f"{fixed}: must be False")
+        for attr in ("alpha_max", "alpha_init"):
+            if getattr(self, attr) != self.alpha_min:
+                raise c.fail(attr, f"{fixed}: must be {a} deg, got {_g(getattr(self, attr) * DEG)} deg")
+        if self.rate_max != 0.0:
+            raise c.fail("rate_max", f"{fixed}: must be 0, got {_g(self.rate_max * DEG)} deg/s")
+
+    def _check_azimuth(self, c: _Checks) -> None:
+        for attr in ("alpha_min", "alpha_max", "alpha_init"):
+            c.within(attr, getattr(self, attr), -MAX_ANGLE, MAX_ANGLE, "deg", show=DEG)
+        c.within("rate_max", self.rate_max, 0.0, MAX_RATE, "deg/s", open_lo=True, show=DEG)
+        lo, hi = self.alpha_min, self.alpha_max
+        sector = f"[{_g(lo * DEG)}, {_g(hi * DEG)}] deg"
+        if not lo < hi:
+            raise c.fail("alpha_max", f"must be > the sector's lower end ({_g(lo * DEG)} deg), got {_g(hi * DEG)} deg")
+        if hi - lo > TWO_PI + FULL_CIRCLE_TOL:
+            raise c.fail("alpha_max", f"the sector {sector} is wider than 360 deg")
+        spans_circle = hi - lo >= TWO_PI - FULL_CIRCLE_TOL
+        if self.full_circle and not spans_circle:
+            attr, end, value = ("alpha_min", -180, lo) if lo != -math.pi else ("alpha_max", 180, hi)
+            raise c.fail(attr, f"a full-circle azimuth has no end stops: must be {end} deg, got {_g(value * DEG)} deg")
+        if spans_circle:
+            # End stops 360 deg apart would be at one physical angle: nobody builds that, so it is the full
+            # circle, stored one way (the allocator turns such a thruster the shorter way round).
+            for attr, value in (("full_circle", True), ("alpha_min", -math.pi), ("alpha_max", math.pi),
+                                ("alpha_init", wrap_angle(self.alpha_init))):
+                object.__setattr__(self, attr, value)
+        elif not lo <= self.alpha_init <= hi:
+            raise c.fail("alpha_init", f"must lie in the sector {sector}, got {_g(self.alpha_init * DEG)} deg")
+
+
+AXIS_NAMES = ("surge", "sway", "yaw")
 
 
 @dataclass(frozen=True)
 class Weights:
-    """Tunable weights of criterion (3). Q is diagonal (surge, sway, yaw), Omega diagonal per thruster."""
+    """Tunable weights of criterion (3). Q is diagonal (surge, sway, yaw), Omega diagonal per thruster.
+    Validated on construction; the rules that need the thrusters (omega per thruster, power_smoothing
+    against the thrust limits) are the Vessel's."""
 
     Q: tuple[float, float, float]
     omega: tuple[float, ...]
@@ -54,6 +215,20 @@ class Weights:
     epsilon: float
     # Smoothing thrust of the power term's quadratic model (see cost.py): W''(0) is infinite otherwise.
     power_smoothing: float
+
+    def __post_init__(self) -> None:
+        c = _Checks("weights")
+        if not isinstance(self.Q, tuple | list) or len(self.Q) != 3:
+            raise c.fail("Q", f"must be 3 numbers (surge, sway, yaw), got {self.Q!r}")
+        for axis, q in zip(AXIS_NAMES, self.Q, strict=True):
+            c.within("Q", q, 0.0, MAX_WEIGHT, "W/N^2" if axis != "yaw" else "W/(N m)^2", open_lo=True, item=axis)
+        if not isinstance(self.omega, tuple | list) or not self.omega:
+            raise c.fail("omega", f"must be one number per thruster, got {self.omega!r}")
+        for i, o in enumerate(self.omega):
+            c.within("omega", o, 0.0, MAX_WEIGHT, "W/rad^2", open_lo=True, item=f"thruster {i + 1}")
+        c.within("rho", self.rho, 0.0, MAX_WEIGHT, "W m^2")
+        c.within("epsilon", self.epsilon, 0.0, MAX_WEIGHT, "m^2", open_lo=True)
+        c.within("power_smoothing", self.power_smoothing, 0.0, MAX_THRUST, "N", open_lo=True)
 
     def with_rho(self, rho: float) -> Weights:
         return replace(self, rho=rho)
@@ -79,15 +254,46 @@ class Vessel:
     k: Array = field(init=False, repr=False, compare=False)
     alpha_init: Array = field(init=False, repr=False, compare=False)
     u_init: Array = field(init=False, repr=False, compare=False)
+    full_circle: NDArray[np.bool_] = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
+        self._check()
         for attr in (
             "x", "y", "u_min", "u_max", "alpha_min", "alpha_max", "rate_max", "thrust_rate_max", "k",
             "alpha_init", "u_init",
         ):
-            arr = np.array([getattr(t, attr) for t in self.thrusters], dtype=float)
-            arr.setflags(write=False)
-            object.__setattr__(self, attr, arr)
+            self._derive(attr, float)
+        self._derive("full_circle", bool)
+
+    def _derive(self, attr: str, dtype: type) -> None:
+        arr: NDArray[Any] = np.array([getattr(t, attr) for t in self.thrusters], dtype=dtype)
+        arr.setflags(write=False)
+        object.__setattr__(self, attr, arr)
+
+    def _check(self) -> None:
+        c = _Checks(f"vessel {self.name!r}")
+        c.text("name", self.name)
+        c.text("description", self.description, empty=True)
+        c.within("sample_time", self.sample_time, 0.0, MAX_SAMPLE_TIME, "s", open_lo=True)
+        ts = self.thrusters
+        if not isinstance(ts, tuple) or not ts or not all(isinstance(t, Thruster) for t in ts):
+            raise c.fail("thrusters", f"must be a non-empty tuple of Thruster, got {ts!r}")
+        names = [t.name for t in ts]
+        if len(set(names)) != len(names):
+            raise c.fail("thrusters.name", f"thruster names must be unique, got {names}")
+        w = self.weights
+        if not isinstance(w, Weights):
+            raise c.fail("weights", f"must be a Weights, got {w!r}")
+        if len(w.omega) != len(ts):
+            raise c.fail("weights.omega", f"need one entry per thruster ({len(ts)}), got {len(w.omega)}")
+        # Above every thruster's largest thrust the 1.5-power curvature would never be used.
+        top = max(max(abs(t.u_min), abs(t.u_max)) for t in ts)
+        c.within("weights.power_smoothing", w.power_smoothing, 0.0, top, "N", open_lo=True,
+                 note=" (up to the largest thrust limit)")
+
+    def with_weights(self, weights: Weights) -> Vessel:
+        """This vessel with other weights, checked against its thrusters."""
+        return replace(self, weights=weights)
 
     @property
     def m(self) -> int:
@@ -101,7 +307,45 @@ class Vessel:
         return np.array([umax.sum(), umax.sum(), float((umax * arm).sum())])
 
 
-# --- loading -------------------------------------------------------------------------------------------
+# --- the file format -----------------------------------------------------------------------------------
+
+# The file's key of every attribute: keys carry their unit, attributes do not.
+VESSEL_KEYS = {"name": "name", "description": "description", "sample_time": "sample_time_s"}
+THRUSTER_KEYS = {
+    "name": "name", "kind": "type", "x": "x_m", "y": "y_m", "u_min": "u_min_N", "u_max": "u_max_N",
+    "u_init": "u_init_N", "k": "k_W_per_N1_5", "thrust_rate_max": "thrust_rate_max_N_s",
+    "alpha_min": "alpha_min_deg", "alpha_max": "alpha_max_deg", "alpha_init": "alpha_init_deg",
+    "rate_max": "rate_max_deg_s", "full_circle": "full_circle",
+}
+WEIGHT_KEYS = {
+    "Q": "Q", "omega": "omega_W_per_rad2", "rho": "rho_W_m2", "epsilon": "epsilon_m2",
+    "power_smoothing": "power_smoothing_N",
+}
+_TOP_KEYS = frozenset({*VESSEL_KEYS.values(), "thruster", "weights"})
+_COMMON_KEYS = frozenset(THRUSTER_KEYS[a] for a in (
+    "name", "kind", "x", "y", "u_min", "u_max", "u_init", "k", "thrust_rate_max"))
+_SECTOR_KEYS = ("alpha_min_deg", "alpha_max_deg")
+# Which keys apply to which thruster type, and why the others do not.
+_APPLIES = {
+    "azimuth": _COMMON_KEYS | {*_SECTOR_KEYS, "alpha_init_deg", "rate_max_deg_s", "full_circle"},
+    "fixed": _COMMON_KEYS | {"alpha_deg"},
+}
+_NOT_APPLICABLE = {
+    "azimuth": "not applicable to an azimuth (it turns: give alpha_min_deg and alpha_max_deg, or full_circle = true)",
+    "fixed": "not applicable to a fixed thruster (it points along alpha_deg and does not turn)",
+}
+_THRUSTER_TABLE_KEYS = _APPLIES["azimuth"] | _APPLIES["fixed"]
+# Where a Thruster's angle attributes come from in the file, when not from their own key.
+_ANGLE_SOURCE = {
+    "fixed": {"alpha_min": "alpha_deg", "alpha_max": "alpha_deg", "alpha_init": "alpha_deg"},
+    "full_circle": {"alpha_min": "full_circle", "alpha_max": "full_circle"},
+    "sector": {},
+}
+_VESSEL_ERROR_KEYS = {
+    **VESSEL_KEYS, "thrusters": "thruster", "thrusters.name": "thruster.name",
+    **{f"weights.{a}": f"weights.{k}" for a, k in WEIGHT_KEYS.items()},
+}
+SCHEMA = "models/vessels/README.md"
 
 
 def vessel_path(name_or_path: str | Path | None) -> Path:
@@ -124,51 +368,31 @@ def read_toml(path: Path, what: str) -> dict[str, Any]:
     try:
         text = path.read_text(encoding="utf-8")
     except OSError as exc:
-        raise VesselError(f"{path}: cannot read {what} file: {exc.strerror or exc}") from exc
+        raise VesselError(f"{path}: cannot read {what} file: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise VesselError(f"{path}: not a UTF-8 text file ({exc.reason} at byte {exc.start})") from None
     try:
         return tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
-        raise VesselError(f"{path}: not valid TOML: {exc}") from exc
+        raise VesselError(f"{path}: not valid TOML: {exc}") from None
 
 
 def parse_vessel(data: dict[str, Any], source: str = "<memory>") -> Vessel:
     ctx = Fields(source)
-    name = ctx.string(data, "name")
-    description = ctx.string(data, "description", default="")
-    sample_time = ctx.number(data, "sample_time", positive=True)
+    _check_keys(ctx, data, _TOP_KEYS, "", VESSEL_KEYS)
     raw_thrusters = data.get("thruster")
     if not isinstance(raw_thrusters, list) or not raw_thrusters:
         raise ctx.error("thruster", "need at least one [[thruster]] table")
     thrusters = tuple(_parse_thruster(ctx, t, i) for i, t in enumerate(raw_thrusters))
-    names = [t.name for t in thrusters]
-    if len(set(names)) != len(names):
-        raise ctx.error("thruster.name", f"names must be unique, got {names}")
-    m = len(thrusters)
-    w = data.get("weights")
-    if not isinstance(w, dict):
-        raise ctx.error("weights", "missing [weights] table")
-    q = ctx.number_list(w, "Q", 3, positive=True, prefix="weights.")
-    omega_raw = w.get("omega")
-    if isinstance(omega_raw, int | float) and not isinstance(omega_raw, bool):
-        omega = (ctx.number(w, "omega", positive=True, prefix="weights."),) * m
-    else:
-        omega = ctx.number_list(w, "omega", m, positive=True, prefix="weights.")
-    weights = Weights(
-        Q=(q[0], q[1], q[2]),
-        omega=omega,
-        rho=ctx.number(w, "rho", nonnegative=True, prefix="weights."),
-        epsilon=ctx.number(w, "epsilon", positive=True, prefix="weights."),
-        power_smoothing=ctx.number(w, "power_smoothing", positive=True, prefix="weights."),
-    )
-    _check_unknown(ctx, data, {"name", "description", "sample_time", "thruster", "weights"}, "")
-    _check_unknown(ctx, w, {"Q", "omega", "rho", "epsilon", "power_smoothing"}, "weights.")
-    return Vessel(name, description, sample_time, thrusters, weights, source)
-
-
-_THRUSTER_KEYS = {
-    "name", "type", "x", "y", "u_min", "u_max", "alpha_deg", "alpha_min_deg", "alpha_max_deg",
-    "rate_max_deg_s", "k", "alpha_init_deg", "u_init", "thrust_rate_max",
-}
+    weights = _parse_weights(ctx, data.get("weights"), len(thrusters))
+    return _build(ctx, "", _VESSEL_ERROR_KEYS, Vessel, {
+        "name": ctx.required(data, "name"),
+        "description": data.get("description", ""),
+        "sample_time": ctx.real(data, "sample_time_s"),
+        "thrusters": thrusters,
+        "weights": weights,
+        "source": source,
+    })
 
 
 def _parse_thruster(ctx: Fields, t: Any, i: int) -> Thruster:
@@ -176,55 +400,82 @@ def _parse_thruster(ctx: Fields, t: Any, i: int) -> Thruster:
     if not isinstance(t, dict):
         raise ctx.error(p[:-1], "must be a table")
     kind = ctx.string(t, "type", prefix=p)
-    if kind not in ("azimuth", "fixed"):
+    if kind not in _APPLIES:
         raise ctx.error(p + "type", f"must be 'azimuth' or 'fixed', got {kind!r}")
-    u_min = ctx.number(t, "u_min", prefix=p)
-    u_max = ctx.number(t, "u_max", prefix=p)
-    if not u_min <= u_max:
-        raise ctx.error(p + "u_max", f"must be >= u_min ({u_min}), got {u_max}")
-    if kind == "fixed":
-        a = ctx.number(t, "alpha_deg", prefix=p)
-        amin = amax = a
-        rate = 0.0
-        ainit = ctx.number(t, "alpha_init_deg", prefix=p, default=a)
-        if ainit != a:
-            raise ctx.error(p + "alpha_init_deg", f"a fixed thruster points at alpha_deg={a}")
+    _check_keys(ctx, t, _APPLIES[kind], p, THRUSTER_KEYS, _NOT_APPLICABLE[kind])
+    full = ctx.boolean(t, "full_circle", prefix=p, default=False)
+    for key in _SECTOR_KEYS:
+        if full and key in t:
+            raise ctx.error(p + key, "not applicable with full_circle = true (no end stops, no sector)")
+    u_min, u_max = ctx.real(t, "u_min_N", p), ctx.real(t, "u_max_N", p)
+    values = {
+        "name": ctx.required(t, "name", p), "kind": kind, "x": ctx.real(t, "x_m", p), "y": ctx.real(t, "y_m", p),
+        "u_min": u_min, "u_max": u_max, "k": ctx.real(t, "k_W_per_N1_5", p),
+        # Default: the admissible thrust nearest zero (u_min for a thruster that must run).
+        "u_init": ctx.real(t, "u_init_N", p, default=min(max(0.0, u_min), u_max)),
+        "thrust_rate_max": ctx.real(t, "thrust_rate_max_N_s", p, default=math.inf),
+        "full_circle": full,
+    }
+    shape = "fixed" if kind == "fixed" else "full_circle" if full else "sector"
+    values.update(_angles(ctx, t, p, shape))
+    return _build(ctx, p, {**THRUSTER_KEYS, **_ANGLE_SOURCE[shape]}, Thruster, values)
+
+
+def _angles(ctx: Fields, t: dict[str, Any], p: str, shape: str) -> dict[str, float]:
+    """alpha_min, alpha_max, alpha_init [rad] and rate_max [rad/s] from the file's degrees."""
+    if shape == "fixed":
+        a = math.radians(ctx.real(t, "alpha_deg", p))
+        return {"alpha_min": a, "alpha_max": a, "alpha_init": a, "rate_max": 0.0}
+    if shape == "full_circle":
+        lo, hi = -180.0, 180.0
     else:
-        amin = ctx.number(t, "alpha_min_deg", prefix=p)
-        amax = ctx.number(t, "alpha_max_deg", prefix=p)
-        if not amin < amax:
-            raise ctx.error(p + "alpha_max_deg", f"must be > alpha_min_deg ({amin}), got {amax}")
-        if amax - amin > 360.0:
-            raise ctx.error(p + "alpha_max_deg", "sector wider than 360 deg")
-        rate = ctx.number(t, "rate_max_deg_s", prefix=p, positive=True)
-        ainit = ctx.number(t, "alpha_init_deg", prefix=p, default=0.5 * (amin + amax))
-        if not amin <= ainit <= amax:
-            raise ctx.error(p + "alpha_init_deg", f"must lie in [{amin}, {amax}], got {ainit}")
-    u_init = ctx.number(t, "u_init", prefix=p, default=min(max(0.0, u_min), u_max))
-    if not u_min <= u_init <= u_max:
-        raise ctx.error(p + "u_init", f"must lie in [{u_min}, {u_max}], got {u_init}")
-    _check_unknown(ctx, t, _THRUSTER_KEYS, p)
-    return Thruster(
-        name=ctx.string(t, "name", prefix=p),
-        kind=kind,
-        x=ctx.number(t, "x", prefix=p),
-        y=ctx.number(t, "y", prefix=p),
-        u_min=u_min,
-        u_max=u_max,
-        alpha_min=math.radians(amin),
-        alpha_max=math.radians(amax),
-        rate_max=math.radians(rate),
-        k=ctx.number(t, "k", prefix=p, positive=True),
-        alpha_init=math.radians(ainit),
-        u_init=u_init,
-        thrust_rate_max=ctx.number(t, "thrust_rate_max", prefix=p, positive=True, default=math.inf),
-    )
+        lo, hi = ctx.real(t, "alpha_min_deg", p), ctx.real(t, "alpha_max_deg", p)
+    # Default start: mid-sector (0 deg, ahead, for the full circle).
+    init = ctx.real(t, "alpha_init_deg", p, default=0.5 * (lo + hi))
+    return {"alpha_min": math.radians(lo), "alpha_max": math.radians(hi), "alpha_init": math.radians(init),
+            "rate_max": math.radians(ctx.real(t, "rate_max_deg_s", p))}
 
 
-def _check_unknown(ctx: Fields, table: dict[str, Any], known: set[str], prefix: str) -> None:
-    unknown = sorted(set(table) - known)
-    if unknown:
-        raise ctx.error(prefix + unknown[0], f"unknown field (known: {', '.join(sorted(known))})")
+def _parse_weights(ctx: Fields, w: Any, m: int) -> Weights:
+    if not isinstance(w, dict):
+        raise ctx.error("weights", "missing [weights] table")
+    p = "weights."
+    _check_keys(ctx, w, frozenset(WEIGHT_KEYS.values()), p, WEIGHT_KEYS)
+    omega_key = WEIGHT_KEYS["omega"]
+    # One number for all thrusters, or a list with one per thruster (its length is the Vessel's rule).
+    omega = ctx.real_list(w, omega_key, p) if isinstance(w.get(omega_key), list) else (ctx.real(w, omega_key, p),) * m
+    return _build(ctx, p, WEIGHT_KEYS, Weights, {
+        "Q": ctx.real_list(w, "Q", p),
+        "omega": omega,
+        "rho": ctx.real(w, WEIGHT_KEYS["rho"], p),
+        "epsilon": ctx.real(w, WEIGHT_KEYS["epsilon"], p),
+        "power_smoothing": ctx.real(w, WEIGHT_KEYS["power_smoothing"], p),
+    })
+
+
+T = TypeVar("T")
+
+
+def _build(ctx: Fields, prefix: str, keys: dict[str, str], cls: type[T], values: dict[str, Any]) -> T:
+    """cls(**values), a FieldError re-raised under the file's key for the attribute."""
+    try:
+        return cls(**values)
+    except FieldError as exc:
+        raise ctx.error(prefix + keys.get(exc.attr, exc.attr), exc.detail) from None
+
+
+def _check_keys(ctx: Fields, table: dict[str, Any], allowed: frozenset[str], prefix: str,
+                attr_keys: dict[str, str], not_applicable: str = "") -> None:
+    """Every key of the table applies here; the first that does not is named, with what it should be."""
+    for key in table:
+        if key in allowed:
+            continue
+        if key in attr_keys and attr_keys[key] != key:
+            raise ctx.error(prefix + key, f"unknown field: the key is now {attr_keys[key]} (file keys carry "
+                            f"their unit; see {SCHEMA})")
+        if not_applicable and key in _THRUSTER_TABLE_KEYS:
+            raise ctx.error(prefix + key, not_applicable)
+        raise ctx.error(prefix + key, f"unknown field (known: {', '.join(sorted(allowed))})")
 
 
 _MISSING = object()
@@ -239,6 +490,12 @@ class Fields:
     def error(self, fieldname: str, msg: str) -> VesselError:
         return VesselError(f"{self.source}: {fieldname}: {msg}")
 
+    def required(self, d: dict[str, Any], key: str, prefix: str = "") -> Any:
+        """The raw value (its checks are the caller's), or "missing"."""
+        if key not in d:
+            raise self.error(prefix + key, "missing")
+        return d[key]
+
     def string(self, d: dict[str, Any], key: str, prefix: str = "", default: object = _MISSING) -> str:
         v = d.get(key, default)
         if v is _MISSING:
@@ -246,6 +503,32 @@ class Fields:
         if not isinstance(v, str) or (not v and default is _MISSING):
             raise self.error(prefix + key, f"must be a non-empty string, got {v!r}")
         return v
+
+    def boolean(self, d: dict[str, Any], key: str, prefix: str = "", default: object = _MISSING) -> bool:
+        v = d.get(key, default)
+        if v is _MISSING:
+            raise self.error(prefix + key, "missing")
+        if not isinstance(v, bool):
+            raise self.error(prefix + key, f"must be true or false (a TOML boolean), got {v!r}")
+        return v
+
+    def real(self, d: dict[str, Any], key: str, prefix: str = "", default: object = _MISSING) -> float:
+        """A TOML number as a float; its value (finite, range) is the caller's to check."""
+        v = d.get(key, default)
+        if v is _MISSING:
+            raise self.error(prefix + key, "missing")
+        if isinstance(v, bool) or not isinstance(v, int | float):
+            raise self.error(prefix + key, f"must be a number, got {v!r}")
+        try:
+            return float(v)
+        except OverflowError:  # TOML integers are unbounded in tomllib
+            raise self.error(prefix + key, f"must be a number within +-1.8e308, got {len(str(v))} digits") from None
+
+    def real_list(self, d: dict[str, Any], key: str, prefix: str = "") -> tuple[float, ...]:
+        v = self.required(d, key, prefix)
+        if not isinstance(v, list):
+            raise self.error(prefix + key, f"must be a list of numbers, got {v!r}")
+        return tuple(self.real({f"{key}[{i}]": x}, f"{key}[{i}]", prefix) for i, x in enumerate(v))
 
     def number(
         self,
@@ -256,29 +539,13 @@ class Fields:
         positive: bool = False,
         nonnegative: bool = False,
     ) -> float:
-        v = d.get(key, default)
-        if v is _MISSING:
-            raise self.error(prefix + key, "missing")
-        if isinstance(v, bool) or not isinstance(v, int | float):
-            raise self.error(prefix + key, f"must be a number, got {v!r}")
-        f = float(v)
-        if math.isnan(f) or (math.isinf(f) and v is not default):
-            raise self.error(prefix + key, f"must be finite, got {v!r}")
+        """A finite number (an infinite default passes), optionally > 0 or >= 0: for files without a
+        dataclass that checks its own values (scenarios)."""
+        f = self.real(d, key, prefix, default)
+        if math.isnan(f) or (math.isinf(f) and d.get(key, default) is not default):
+            raise self.error(prefix + key, f"must be finite, got {f!r}")
         if positive and not f > 0:
-            raise self.error(prefix + key, f"must be > 0, got {v!r}")
+            raise self.error(prefix + key, f"must be > 0, got {f!r}")
         if nonnegative and not f >= 0:
-            raise self.error(prefix + key, f"must be >= 0, got {v!r}")
+            raise self.error(prefix + key, f"must be >= 0, got {f!r}")
         return f
-
-    def number_list(
-        self, d: dict[str, Any], key: str, n: int, prefix: str = "", positive: bool = False
-    ) -> tuple[float, ...]:
-        v = d.get(key, _MISSING)
-        if v is _MISSING:
-            raise self.error(prefix + key, "missing")
-        if not isinstance(v, list) or len(v) != n:
-            raise self.error(prefix + key, f"must be a list of {n} numbers, got {v!r}")
-        return tuple(
-            self.number({f"{key}[{i}]": x}, f"{key}[{i}]", prefix=prefix, positive=positive)
-            for i, x in enumerate(v)
-        )

@@ -31,6 +31,12 @@ STATE_CHOICES = {
 }
 
 
+# The allocator keeps a full-circle azimuth's angle in (-pi, pi] (models/vessels/README.md), inside the
+# signal's range; the thruster turns to it the shorter way round.
+AZIMUTH_COMMENT = ("Azimuth setpoint, body frame, 0 = thrust ahead, positive to starboard. A full-circle "
+                   "azimuth (no end stops) is wrapped to (-180, 180] deg = (-pi, pi] rad.")
+
+
 @dataclass(frozen=True)
 class Scales:
     """Resolution and range of the physical signals; the defaults cover the paper vessel with margin."""
@@ -178,6 +184,8 @@ def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None) -> str:
         out.append("")
     for fid, _, _, _, comment in msgs:
         out.append(f'CM_ BO_ {fid} "{comment}";')
+    for i in range(1, n_thrusters + 1):
+        out.append(f'CM_ SG_ {SETPOINT_BASE + i} Azimuth "{AZIMUTH_COMMENT}";')
     out.append('BA_DEF_ BO_ "E2E_DataID" INT 0 255;')
     out.append('BA_DEF_DEF_ "E2E_DataID" 0;')
     for fid, *_ in msgs:
