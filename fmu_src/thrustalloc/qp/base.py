@@ -32,9 +32,10 @@ class QPProblem:
 @dataclass(slots=True)
 class QPSolution:
     x: Array
-    ok: bool
-    status: str
+    ok: bool  # x is finite and may be used (exact, or inexact but near the optimum)
+    status: str  # the backend's exit status, by name
     iterations: int
+    exact: bool = True  # solved to the backend's full tolerance
 
 
 class QPBackend(Protocol):

@@ -10,8 +10,25 @@ import numpy as np
 
 from .base import QPProblem, QPSolution
 
-_EXIT = {1: "optimal", 2: "soft_optimal", -1: "infeasible", -2: "cycling", -3: "unbounded",
-         -4: "iteration_limit", -5: "nonconvex", -6: "initial_infeasible"}
+# Every exit flag DAQP defines (daqp/include/constants.h, DAQP_EXIT_*), and whether its x may be used.
+# OPTIMAL_INEXACT (4) is an optimum found after cycling at the rounding level with a hard constraint off by
+# more than primal_tol: close enough, since the SQP layer clips every limit after the solve anyway.
+# SOFT_OPTIMAL (2) cannot occur (no soft constraints here) and would be usable for the same reason.
+EXIT_FLAGS: dict[int, tuple[str, bool]] = {
+    1: ("optimal", True),
+    2: ("soft_optimal", True),
+    4: ("optimal_inexact", True),
+    -1: ("infeasible", False),
+    -2: ("cycling", False),
+    -3: ("unbounded", False),
+    -4: ("iteration_limit", False),
+    -5: ("nonconvex", False),
+    -6: ("overdetermined_initial", False),
+    -7: ("time_limit", False),
+    -8: ("unsupported", False),
+}
+# Status strings of the usable flags, to tell an exact solve from an inexact one.
+EXACT = "optimal"
 
 
 # DAQP's pivot tolerance for a singular active set (default ~1e-11 relative). When every thrust and
@@ -45,6 +62,7 @@ class DaqpBackend:
         x, _fval, exitflag, info = daqp.solve(
             self._hess, problem.f, problem.a_eq, bu, bl, self._sense, sing_tol=SING_TOL
         )
+        status, usable = EXIT_FLAGS.get(exitflag, (f"unknown_exitflag_{exitflag}", False))
         # One sum is non-finite iff any entry is (a Python sum: cheaper than numpy's for a few entries).
-        ok = exitflag == 1 and math.isfinite(sum(x.tolist()))
-        return QPSolution(x, ok, _EXIT.get(exitflag) or f"exitflag {exitflag}", info["iterations"])
+        ok = usable and math.isfinite(sum(x.tolist()))
+        return QPSolution(x, ok, status, info["iterations"], exact=ok and exitflag == 1)

@@ -15,6 +15,24 @@ import scipy.sparse as sp
 
 from .base import QPProblem, QPSolution
 
+# Every status OSQP defines (osqp.SolverStatus, by value), and whether its x may be used. The iterate of a
+# run that met a looser tolerance or its iteration/time budget is finite and near the optimum on this
+# always-feasible QP: usable, since the SQP layer clips every limit and its line search accepts the step
+# only if it does not increase the merit function. An "infeasible" x is a certificate, not a solution.
+STATUS_VALUES: dict[int, tuple[str, bool]] = {
+    1: ("solved", True),
+    2: ("solved_inaccurate", True),
+    3: ("primal_infeasible", False),
+    4: ("primal_infeasible_inaccurate", False),
+    5: ("dual_infeasible", False),
+    6: ("dual_infeasible_inaccurate", False),
+    7: ("max_iter_reached", True),
+    8: ("time_limit_reached", True),
+    9: ("non_convex", False),
+    10: ("interrupted", False),
+    11: ("unsolved", False),
+}
+
 SETTINGS = dict(
     eps_abs=1e-9,
     eps_rel=1e-9,
@@ -80,8 +98,7 @@ class OsqpBackend:
         assert self._solver is not None
         res = self._solver.solve(raise_error=False)  # a miss is a status here, not an exception
         x = np.asarray(res.x, dtype=float)
-        status = str(res.info.status)
-        # "solved inaccurate": the iteration limit met a 10x looser tolerance; close enough to act on,
-        # since the recovery step enforces the limits (the status is reported per sample).
-        ok = status in ("solved", "solved inaccurate") and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
-        return QPSolution(x, ok, status, int(res.info.iter))
+        value = int(res.info.status_val)
+        status, usable = STATUS_VALUES.get(value, (f"unknown_status_{value}", False))
+        ok = usable and x.size == problem.h.size and bool(np.all(np.isfinite(x)))
+        return QPSolution(x, ok, status, int(res.info.iter), exact=ok and value == 1)
