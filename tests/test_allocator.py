@@ -41,18 +41,18 @@ def _mixed_vessel() -> Vessel:
 
     def azimuth(name: str, y: float) -> dict[str, Any]:
         return {
-            "name": name, "type": "azimuth", "x": -20.0, "y": y, "u_min": 0.0, "u_max": 1e5,
-            "alpha_min_deg": -180.0, "alpha_max_deg": 180.0, "rate_max_deg_s": 10.0, "k": 0.015,
+            "name": name, "type": "azimuth", "x_m": -20.0, "y_m": y, "u_min_N": 0.0, "u_max_N": 1e5,
+            "alpha_min_deg": -180.0, "alpha_max_deg": 180.0, "rate_max_deg_s": 10.0, "k_W_per_N1_5": 0.015,
             "alpha_init_deg": 0.0,
         }
 
     d["thruster"] = [
         azimuth("aft_port", -5.0),
         azimuth("aft_starboard", 5.0),
-        {"name": "bow_tunnel", "type": "fixed", "x": 18.0, "y": 0.0, "u_min": -3e4, "u_max": 3e4,
-         "alpha_deg": 90.0, "k": 0.03, "thrust_rate_max": 1e5},
-        {"name": "main", "type": "fixed", "x": -25.0, "y": 0.0, "u_min": -2e4, "u_max": 8e4,
-         "alpha_deg": 0.0, "k": 0.012},
+        {"name": "bow_tunnel", "type": "fixed", "x_m": 18.0, "y_m": 0.0, "u_min_N": -3e4, "u_max_N": 3e4,
+         "alpha_deg": 90.0, "k_W_per_N1_5": 0.03, "thrust_rate_max_N_s": 1e5},
+        {"name": "main", "type": "fixed", "x_m": -25.0, "y_m": 0.0, "u_min_N": -2e4, "u_max_N": 8e4,
+         "alpha_deg": 0.0, "k_W_per_N1_5": 0.012},
     ]
     return make_vessel(d, source="mixed.toml")
 
@@ -64,8 +64,8 @@ def _must_run_vessel() -> Vessel:
     """The paper's vessel with two thrusters that may not stop while healthy (u_min > 0), one of them
     also thrust-rate limited: a fault still gives 0, recovery restarts at u_min."""
     d = paper_dict()
-    d["thruster"][0]["u_min"] = 5e3
-    d["thruster"][1].update(u_min=3e3, thrust_rate_max=2e4)
+    d["thruster"][0]["u_min_N"] = 5e3
+    d["thruster"][1].update(u_min_N=3e3, thrust_rate_max_N_s=2e4)
     return make_vessel(d, source="must_run.toml")
 
 
@@ -94,7 +94,11 @@ def check_sample(
     healthy = ~faults
     assert np.all(r.u[healthy] >= v.u_min[healthy] - TOL) and np.all(r.u <= v.u_max + TOL), r.u
     assert np.all(r.alpha >= v.alpha_min - TOL) and np.all(r.alpha <= v.alpha_max + TOL), r.alpha
-    assert np.all(np.abs(r.alpha - prev.alpha) <= v.rate_max * dt + TOL), (r.alpha - prev.alpha, dt)
+    turned = r.alpha - prev.alpha
+    full = v.full_circle  # no end stops: the output is wrapped to (-pi, pi], a turn is the wrapped difference
+    assert np.all(r.alpha[full] > -math.pi) and np.all(r.alpha[full] <= math.pi), r.alpha
+    turned[full] = np.angle(np.exp(1j * turned[full]))
+    assert np.all(np.abs(turned) <= v.rate_max * dt + TOL), (turned, dt)
     # Thrust rate, from the previous thrust; a thruster back from a fault below a positive u_min restarts
     # from u_min (magnitude limits win over the rate limit), so its rate counts from the nearest limit.
     du = np.abs(r.u - np.clip(prev.u, v.u_min, v.u_max))[healthy]
@@ -108,8 +112,8 @@ def check_sample(
     # reported quantities are what they claim to be
     np.testing.assert_allclose(r.tau, b_matrix(v, r.alpha) @ r.u, rtol=1e-12, atol=1e-9 * v.tau_bound.max())
     assert r.power == pytest.approx(float(np.sum(v.k * np.abs(r.u) ** 1.5)), rel=1e-12, abs=1e-12)
-    b = b_matrix(v, r.alpha)
-    scale = float(np.sum(b * b) / 3.0) ** 3
+    b = b_matrix(v, r.alpha)[:, healthy]  # a faulted thruster leaves det(B B^T)
+    scale = float(np.sum(b_matrix(v, r.alpha) ** 2) / 3.0) ** 3
     with np.errstate(all="ignore"):  # LU of an exactly singular B B^T divides by zero, harmlessly
         det = float(np.linalg.det(b @ b.T))
     assert r.det_bbt == pytest.approx(det, rel=1e-9, abs=1e-11 * scale)
@@ -205,11 +209,12 @@ def _random_vessels(draw: st.DrawFn) -> Vessel:
     for i in range(m):
         u_max = draw(st.floats(1e3, 2e5))
         t: dict[str, Any] = {
-            "name": f"t{i}", "x": draw(st.floats(-40, 40)), "y": draw(st.floats(-10, 10)), "u_max": u_max,
-            "u_min": u_max * draw(st.sampled_from([0.0, -0.3, -1.0, 0.1])), "k": draw(st.floats(0.005, 0.05)),
+            "name": f"t{i}", "x_m": draw(st.floats(-40, 40)), "y_m": draw(st.floats(-10, 10)), "u_max_N": u_max,
+            "u_min_N": u_max * draw(st.sampled_from([0.0, -0.3, -1.0, 0.1])),
+            "k_W_per_N1_5": draw(st.floats(0.005, 0.05)),
         }
         if draw(st.booleans()):
-            t["thrust_rate_max"] = draw(st.floats(1e3, 1e5))
+            t["thrust_rate_max_N_s"] = draw(st.floats(1e3, 1e5))
         if draw(st.integers(0, 2)) == 0:
             t.update(type="fixed", alpha_deg=draw(st.floats(-180, 180)))
         else:
@@ -220,7 +225,8 @@ def _random_vessels(draw: st.DrawFn) -> Vessel:
         ths.append(t)
     d = paper_dict()
     d["thruster"] = ths
-    d["weights"].update(omega=draw(st.floats(1e2, 1e6)), rho=draw(st.sampled_from([0.0, 3e5, 5e7])))
+    d["weights"].update(omega_W_per_rad2=draw(st.floats(1e2, 1e6)),
+                        rho_W_m2=draw(st.sampled_from([0.0, 3e5, 5e7])))
     return make_vessel(d, source="random.toml")
 
 
@@ -294,7 +300,7 @@ def test_recovered_thruster_with_minimum_thrust_restarts_within_limits() -> None
     once; on recovery the magnitude limit wins over the rate limit (it cannot climb from 0 to u_min in one
     sample), and from there on it is rate limited again."""
     d = paper_dict()
-    d["thruster"][0].update(u_min=5e3, thrust_rate_max=2e4)  # 2 kN per 0.1 s sample
+    d["thruster"][0].update(u_min_N=5e3, thrust_rate_max_N_s=2e4)  # 2 kN per 0.1 s sample
     v = make_vessel(d)
     alloc = Allocator(v)
     tau = np.array([2e5, 0.0, 0.0])
@@ -320,11 +326,12 @@ def _failing_solver(alloc: Allocator) -> None:
         return QPSolution(np.full(problem.h.size, np.nan), False, "injected failure", 0)
 
     vars(alloc.backend)["solve"] = solve  # an instance attribute shadows the method
+    vars(alloc._sqp.alternate)["solve"] = solve  # noqa: SLF001 - and the alternate backend fails too
 
 
 def test_solver_failure_keeps_every_limit_on_fault_recovery() -> None:
-    """Status.SOLVER_FALLBACK promises the previous azimuths held and the thrust within limits: also for a
-    thruster that must run (u_min > 0) and has just come back from a fault."""
+    """Status.SOLVER_FALLBACK: the damped least-squares step still meets every limit, also for a thruster
+    that must run (u_min > 0) and has just come back from a fault."""
     v = MUST_RUN
     alloc = Allocator(v)
     tau = np.array([2e5, 0.0, 0.0])
@@ -335,13 +342,15 @@ def test_solver_failure_keeps_every_limit_on_fault_recovery() -> None:
     none = np.zeros(4, dtype=bool)
     r = alloc.step(tau, none)
     assert r.status & Status.SOLVER_FALLBACK  # the failure was injected
-    np.testing.assert_array_equal(r.alpha, prev.alpha)
+    assert r.path == "fallback"
     check_sample(v, prev, tau, none, v.sample_time, r)
 
 
-def test_solver_failure_holds_azimuths_within_limits() -> None:
+def test_solver_failure_keeps_every_limit_and_tracks() -> None:
+    """Every QP fails: each sample still meets every limit, and the fallback keeps tracking the command
+    (it is not a held output)."""
     v = MIXED
-    alloc = Allocator(v)
+    alloc = Allocator(v, global_search=False)
     run(alloc, [5e4, 1e4, -2e5], 100)
     _failing_solver(alloc)
     none = np.zeros(v.m, dtype=bool)
@@ -351,19 +360,25 @@ def test_solver_failure_holds_azimuths_within_limits() -> None:
         r = alloc.step(np.array(tau, float), faults)
         assert r.status & Status.SOLVER_FALLBACK
         check_sample(v, prev, np.array(tau, float), faults, v.sample_time, r)
-        np.testing.assert_array_equal(r.alpha, prev.alpha)
+    # A new attainable command, every solve failing: met by the fallback alone.
+    cmd = np.array([-3e4, 1.5e4, 1e5])
+    before = alloc.step(cmd, none)
+    rs = run(alloc, cmd, 300, none)
+    assert all(r.status & Status.SOLVER_FALLBACK for r in rs)
+    assert np.linalg.norm(rs[-1].slack) < 1e-3 * np.linalg.norm(cmd) < np.linalg.norm(before.slack)
 
 
 def _three_thruster_vessel() -> Vessel:
     """One wide-sector azimuth and two fixed thrusters (one of them must run): little yaw authority."""
     d = paper_dict()
     d["thruster"] = [
-        {"name": "azi", "type": "azimuth", "x": 30.0, "y": -2.6, "u_min": -2.7e4, "u_max": 1.5e5, "k": 0.046,
-         "thrust_rate_max": 9.5e4, "alpha_min_deg": -110.0, "alpha_max_deg": 218.0, "rate_max_deg_s": 14.0},
-        {"name": "aft", "type": "fixed", "x": -27.0, "y": -0.6, "u_min": -7.5e4, "u_max": 1.9e5, "k": 0.0055,
-         "alpha_deg": 75.0},
-        {"name": "bow", "type": "fixed", "x": 35.0, "y": 4.4, "u_min": 2.3e3, "u_max": 2.7e4, "k": 0.021,
-         "alpha_deg": -140.0},
+        {"name": "azi", "type": "azimuth", "x_m": 30.0, "y_m": -2.6, "u_min_N": -2.7e4, "u_max_N": 1.5e5,
+         "k_W_per_N1_5": 0.046, "thrust_rate_max_N_s": 9.5e4, "alpha_min_deg": -110.0, "alpha_max_deg": 218.0,
+         "rate_max_deg_s": 14.0},
+        {"name": "aft", "type": "fixed", "x_m": -27.0, "y_m": -0.6, "u_min_N": -7.5e4, "u_max_N": 1.9e5,
+         "k_W_per_N1_5": 0.0055, "alpha_deg": 75.0},
+        {"name": "bow", "type": "fixed", "x_m": 35.0, "y_m": 4.4, "u_min_N": 2.3e3, "u_max_N": 2.7e4,
+         "k_W_per_N1_5": 0.021, "alpha_deg": -140.0},
     ]
     return make_vessel(d, source="three.toml")
 
@@ -548,9 +563,9 @@ def test_unattainable_command_best_effort(command: list[float]) -> None:
 
 
 _OSQP_SATURATED = (
-    "BUG osqp backend: for an unattainable command (1e6 N, 5e5 N, 0) OSQP returns 'primal infeasible' on "
-    "398 of 400 samples for a QP that is always feasible (the slack is free), so the allocator falls back "
-    "(SOLVER_FALLBACK) and holds the azimuths near 0.2 deg instead of turning them to 25 deg (daqp)"
+    "osqp backend: for an unattainable command (1e6 N, 5e5 N, 0) OSQP returns 'primal infeasible' on "
+    "193 of 400 samples for a QP that is always feasible (the slack is free: its pivot ~1/(2Q) is too stiff "
+    "for a first-order method); the damped least-squares fallback reaches the same best effort as daqp"
 )
 
 
@@ -647,7 +662,7 @@ def test_steady_state_is_a_kkt_point_of_the_nonlinear_problem(command: list[floa
     derivative of J vanishes, or points out of the bound the variable sits on."""
     v = PAPER
     tau = np.array(command)
-    rs = run(Allocator(v), tau, 500)
+    rs = run(Allocator(v), tau, 1200)
     r = rs[-1]
     assert np.abs(r.alpha - rs[-2].alpha).max() < 1e-12  # settled
     gu, ga = _criterion_gradients(v, tau, r.u, r.alpha)
@@ -794,11 +809,6 @@ STEADY = {
     "pure surge": [2e5, 0.0, 0.0],
     "surge, sway, yaw": [1.5e5, 2e4, -3e5],
 }
-_OSQP_NO_CONVERGENCE = (
-    "BUG osqp backend: on the attainable steady command (1.5e5 N, 2e4 N, -3e5 Nm) OSQP ends 399 of 400 "
-    "samples 'solved inaccurate' (taken as failed: SOLVER_FALLBACK), the azimuths stay at 0.1 deg and the "
-    "2e4 N sway is never produced, while daqp meets the command (azimuths 8/-4/10/16 deg)"
-)
 
 
 @pytest.mark.parametrize(
@@ -806,9 +816,7 @@ _OSQP_NO_CONVERGENCE = (
     [
         STEADY["surge and yaw"],
         STEADY["pure surge"],
-        pytest.param(
-            STEADY["surge, sway, yaw"], marks=pytest.mark.xfail(strict=True, reason=_OSQP_NO_CONVERGENCE)
-        ),
+        STEADY["surge, sway, yaw"],
     ],
     ids=list(STEADY),
 )
@@ -834,17 +842,16 @@ def test_backends_agree_on_steady_command(command: list[float]) -> None:
     assert ro.power == pytest.approx(rd.power, rel=0.01)
 
 
-_OSQP_ATTAINABLE = _OSQP_NO_CONVERGENCE + "; every such sample is a SOLVER_FALLBACK with the azimuths held"
-
-
-@pytest.mark.parametrize(
-    "backend", ["daqp", pytest.param("osqp", marks=pytest.mark.xfail(strict=True, reason=_OSQP_ATTAINABLE))]
-)
+@pytest.mark.parametrize("backend", ["daqp", "osqp"])
 def test_backend_solves_every_sample_of_attainable_command(backend: str) -> None:
+    """Every sample is solved as a QP (OSQP may fail on the singular start, where the alternate backend
+    solves it): never the least-squares fallback, never a held output, and the command is met."""
     alloc = Allocator(PAPER, backend=backend)
     rs = run(alloc, STEADY["surge, sway, yaw"], 200)
-    fallbacks = [i for i, r in enumerate(rs) if r.status & Status.SOLVER_FALLBACK]
-    assert not fallbacks, f"{len(fallbacks)} fallbacks, first at sample {fallbacks[0]}"
+    paths = {r.path for r in rs}
+    assert paths <= {"qp", "qp_inexact", "alternate"}, paths
+    assert sum(r.path == "alternate" for r in rs) <= 2
+    assert np.linalg.norm(rs[-1].slack) < 1e-3 * np.linalg.norm(STEADY["surge, sway, yaw"])
 
 
 @pytest.mark.parametrize("backend", ["daqp", "osqp"])

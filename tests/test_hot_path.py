@@ -46,4 +46,4 @@ def test_power_model_matches_reference(u: list[float]) -> None:
     grad, scale = PowerModel(k, 1000.0).gradient_and_scale(u)
     ua = np.array(u)
     assert np.allclose(grad, power_gradient(ua, k), rtol=1e-12, atol=0)
-    assert np.allclose(np.array(scale), 1.0 / np.sqrt(power_curvature(ua, k, 1000.0)), rtol=1e-12, atol=0)
+    assert np.allclose(np.array(scale), 1.0 / np.sqrt(2.0 * power_curvature(ua, k, 1000.0)), rtol=1e-12, atol=0)

@@ -4,7 +4,8 @@
     result = alloc.step(tau=np.array([X, Y, N]), faults=np.zeros(m, bool))
 
 It knows nothing of FMI or CAN. Bad commands never raise and never produce NaN or out-of-limit output:
-they are flagged in `Allocation.status` and the last accepted command is used instead.
+they are flagged in `Allocation.status` and the last accepted command is used instead. Arguments of the
+wrong shape or type (a programming error, not a bad command) raise ValueError with one line saying what.
 """
 
 from __future__ import annotations
@@ -17,6 +18,8 @@ from dataclasses import dataclass, replace
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from .configuration import ARRIVED, ConfigurationSearch, SearchState
+from .effectiveness import Linearisation
 from .qp import DEFAULT_BACKEND, QPProblem, make_backend
 from .sqp import SampleBounds, SqpStep
 from .vessel import Vessel, Weights
@@ -28,6 +31,7 @@ Array = NDArray[np.float64]
 TAU_CLAMP_FACTOR = 10.0
 # Slack above this fraction of the attainable range counts as "command not attained".
 SATURATION_FRACTION = 1e-3
+TWO_PI = 2.0 * math.pi
 
 
 class Status(enum.IntFlag):
@@ -35,117 +39,172 @@ class Status(enum.IntFlag):
     SATURATED = 1  # commanded tau not attained (slack non-negligible)
     INPUT_CLAMPED = 2  # |tau| absurdly large, clamped
     INPUT_REJECTED = 4  # tau not finite: last accepted command used
-    SOLVER_FALLBACK = 8  # QP failed: previous azimuths held, thrust kept within limits
+    SOLVER_FALLBACK = 8  # the backend failed: the alternate backend's solution or a least-squares step was used
     ALL_FAULTED = 16  # no healthy thruster
+    SOLVER_INEXACT = 32  # QP solved inexactly (backend's looser tolerance); its solution was used
+    MIGRATING = 64  # azimuths turning to a better configuration found by the global search (configuration.py)
 
 
 _SATURATED, _CLAMPED, _REJECTED = int(Status.SATURATED), int(Status.INPUT_CLAMPED), int(Status.INPUT_REJECTED)
-_FALLBACK, _ALL_FAULTED = int(Status.SOLVER_FALLBACK), int(Status.ALL_FAULTED)
-_STATUS = [Status(i) for i in range(32)]  # every combination, looked up rather than constructed
+_FALLBACK, _ALL_FAULTED, _INEXACT = int(Status.SOLVER_FALLBACK), int(Status.ALL_FAULTED), int(Status.SOLVER_INEXACT)
+_MIGRATING = int(Status.MIGRATING)
+_STATUS = [Status(i) for i in range(128)]  # every combination, looked up rather than constructed
 
 
 @dataclass(slots=True)
 class Allocation:
     u: Array  # N
-    alpha: Array  # rad
+    alpha: Array  # rad; full-circle azimuths wrapped to (-pi, pi]
     tau: Array  # achieved B(alpha) u (nonlinear)
     slack: Array  # commanded (as used) - achieved
     power: float  # sum k |u|^{3/2}
-    det_bbt: float  # det(B B^T)
+    det_bbt: float  # det(B B^T) over the healthy thrusters
     status: Status
-    solver_status: str
+    solver_status: str  # the QP backend's exit status, by name
     iterations: int  # QP iterations summed over SQP iterations
+    path: str = "qp"  # which step ran: "qp", "qp_inexact", "alternate", "fallback" or "held" (sqp.StepResult)
 
 
 @dataclass(slots=True)
 class AllocatorState:
-    """Everything that changes a later step: previous azimuths and thrusts, last accepted command."""
+    """Everything that changes a later step: previous azimuths and thrusts, last accepted command, and the
+    multiplier estimate of the force rows (the next QP's azimuth curvature)."""
 
     alpha: Array
     u: Array
     tau: Array
+    lam: Array | None = None  # (3,); None: zero (no curvature information yet)
+    search: Array | None = None  # the global search's state (configuration.SearchState); None: none yet
 
     def copy(self) -> AllocatorState:
-        return AllocatorState(self.alpha.copy(), self.u.copy(), self.tau.copy())
+        return AllocatorState(
+            self.alpha.copy(), self.u.copy(), self.tau.copy(),
+            None if self.lam is None else self.lam.copy(), None if self.search is None else self.search.copy(),
+        )
 
     def to_bytes(self) -> bytes:
-        values = np.concatenate([self.alpha, self.u, self.tau]).astype("<f8")
-        return struct.pack("<4sI", b"TAS1", self.alpha.size) + values.tobytes()
+        m = self.alpha.size
+        lam = np.zeros(3) if self.lam is None else self.lam
+        search = np.array(SearchState().to_list(m)) if self.search is None else self.search
+        values = np.concatenate([self.alpha, self.u, self.tau, lam, search]).astype("<f8")
+        return struct.pack("<4sI", b"TAS3", m) + values.tobytes()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> AllocatorState:
         if len(data) < 8:
             raise ValueError(f"not a thrust-allocator state: {len(data)} bytes")
         magic, m = struct.unpack_from("<4sI", data)
-        if magic != b"TAS1" or len(data) != 8 + 8 * (2 * m + 3):
-            raise ValueError("not a thrust-allocator state")
+        if magic != b"TAS3" or m > 10_000 or len(data) != 8 + 8 * (2 * m + 6 + SearchState.size(m)):
+            raise ValueError("not a thrust-allocator state (or one from another version)")
         v = np.frombuffer(data, dtype="<f8", offset=8).astype(float)
-        return cls(v[:m].copy(), v[m : 2 * m].copy(), v[2 * m :].copy())
+        return cls(v[:m].copy(), v[m : 2 * m].copy(), v[2 * m : 2 * m + 3].copy(), v[2 * m + 3 : 2 * m + 6].copy(),
+                   v[2 * m + 6 :].copy())
+
+
+def wrap_angle(a: float) -> float:
+    """a in (-pi, pi]."""
+    w = math.remainder(a, TWO_PI)
+    return w + TWO_PI if w <= -math.pi else w
 
 
 class Allocator:
+    """Thrust allocation for one vessel, one sample at a time (see the module docstring)."""
+
     def __init__(
         self,
         vessel: Vessel,
         backend: str = DEFAULT_BACKEND,
         weights: Weights | None = None,
         sqp_iterations: int = 1,
+        global_search: bool = True,
     ) -> None:
-        if sqp_iterations < 1:
-            raise ValueError("sqp_iterations must be >= 1")
+        if isinstance(sqp_iterations, bool) or not isinstance(sqp_iterations, int) or sqp_iterations < 1:
+            raise ValueError(f"sqp_iterations must be an integer >= 1, got {sqp_iterations!r}")
         self.vessel = v = vessel
         self.backend_name = backend
         self.backend = make_backend(backend)
-        self._sqp = SqpStep(vessel, check_weights(weights or vessel.weights, vessel.m), self.backend)
+        alternate = make_backend("osqp" if backend == "daqp" else "daqp")
+        self._sqp = SqpStep(vessel, check_weights(weights or vessel.weights, vessel.m), self.backend, alternate)
         self.sqp_iterations = sqp_iterations
-        self._m = v.m
+        self._m = m = v.m
+        self._full_circle = [bool(f) for f in getattr(v, "full_circle", np.zeros(m, bool))]
+        self._any_full_circle = any(self._full_circle)
         # z = (u, alpha) as one list of floats: limits, rates and the recovery act on it element-wise.
-        self._z_min = np.concatenate([v.u_min, v.alpha_min]).tolist()
-        self._z_max = np.concatenate([v.u_max, v.alpha_max]).tolist()
+        # A full-circle azimuth has no end stops: only its rate bounds it.
+        a_min = [-math.inf if f else a for f, a in zip(self._full_circle, v.alpha_min.tolist(), strict=True)]
+        a_max = [math.inf if f else a for f, a in zip(self._full_circle, v.alpha_max.tolist(), strict=True)]
+        self._z_min = v.u_min.tolist() + a_min
+        self._z_max = v.u_max.tolist() + a_max
         self._z_rate = np.concatenate([v.thrust_rate_max, v.rate_max]).tolist()
         self._thrust_rate_limited = bool(np.isfinite(v.thrust_rate_max).any())
         self._rate_dt: tuple[float, list[float]] = (-1.0, self._z_rate)
         self._k = v.k.tolist()
+        self._u_scale = max(float(np.max(np.maximum(np.abs(v.u_min), np.abs(v.u_max)))), 1.0)
         tau_bound = v.tau_bound
         self._tau_limit = (TAU_CLAMP_FACTOR * tau_bound).tolist()
         self._saturation = (SATURATION_FRACTION * tau_bound).tolist()
+        # The global configuration search (configuration.py), for vessels with an azimuth to place.
+        # DAQP whatever the per-sample backend: exact and stateless, so a restored state continues bit for bit.
+        search = ConfigurationSearch(v, self._sqp.weights, make_backend("daqp"), self._full_circle)
+        self._search = search if global_search and search.any_azimuth else None
         self.reset()
 
     # --- state -----------------------------------------------------------------------------------------
     def reset(self, alpha: ArrayLike | None = None, u: ArrayLike | None = None) -> None:
+        """Back to the vessel's initial state, or to the given azimuths [rad] and thrusts [N] (finite; clipped
+        into the limits, full-circle azimuths wrapped)."""
         v = self.vessel
-        a = v.alpha_init if alpha is None else np.asarray(alpha, float).reshape(v.m)
-        uu = v.u_init if u is None else np.asarray(u, float).reshape(v.m)
-        z = np.minimum(np.maximum(np.concatenate([uu, a]), self._z_min), self._z_max)
-        self._set(z.tolist(), [0.0, 0.0, 0.0])
+        a = v.alpha_init if alpha is None else _finite_vector(alpha, v.m, "alpha")
+        uu = v.u_init if u is None else _finite_vector(u, v.m, "u")
+        z = self._inside(np.concatenate([uu, a]).tolist())
+        self._set(z, [0.0, 0.0, 0.0], [0.0, 0.0, 0.0], SearchState())
 
-    def _set(self, z: list[float], tau: list[float]) -> None:
+    def _inside(self, z: list[float]) -> list[float]:
+        """z clipped into the magnitude limits and sectors, full-circle azimuths wrapped."""
+        z = [min(max(zi, lo), hi) for zi, lo, hi in zip(z, self._z_min, self._z_max, strict=True)]
+        return self._wrapped(z)
+
+    def _wrapped(self, z: list[float]) -> list[float]:
+        if self._any_full_circle:
+            m = self._m
+            for i, full in enumerate(self._full_circle):
+                if full:
+                    z[m + i] = wrap_angle(z[m + i])
+        return z
+
+    def _set(self, z: list[float], tau: list[float], lam: list[float], search: SearchState) -> None:
         self._z = z
         self._tau = tau
+        self._lam = lam
+        self._search_state = search
         # Derived from alpha alone, so restoring a state restores it bit for bit.
-        self._lin = self._sqp.layout.linearise(z[self._m :])
+        self._lin = self._sqp.layout.linearise(z[self._m :], None)
 
     @property
     def state(self) -> AllocatorState:
         m = self._m
-        return AllocatorState(np.array(self._z[m:]), np.array(self._z[:m]), np.array(self._tau))
+        return AllocatorState(np.array(self._z[m:]), np.array(self._z[:m]), np.array(self._tau), np.array(self._lam),
+                              np.array(self._search_state.to_list(m)))
 
     def get_state(self) -> AllocatorState:
         return self.state
 
     def set_state(self, state: AllocatorState) -> None:
         m = self._m
-        if state.alpha.shape != (m,) or state.u.shape != (m,) or state.tau.shape != (3,):
+        lam = np.zeros(3) if state.lam is None else np.asarray(state.lam, float)
+        if state.alpha.shape != (m,) or state.u.shape != (m,) or state.tau.shape != (3,) or lam.shape != (3,):
             raise ValueError(f"state is for {state.alpha.size} thrusters, vessel has {m}")
-        v = self.vessel
-        for name, value, lo, hi in (("alpha", state.alpha, v.alpha_min, v.alpha_max), ("u", state.u, v.u_min, v.u_max)):
+        lo, hi = np.array(self._z_min), np.array(self._z_max)
+        for name, value, vlo, vhi in (("alpha", state.alpha, lo[m:], hi[m:]), ("u", state.u, lo[:m], hi[:m])):
             # A faulted thruster may sit at u = 0 outside [u_min, u_max]; anything else is not a state of ours.
-            ok = np.isfinite(value) & (((value >= lo - 1e-9) & (value <= hi + 1e-9)) | ((value == 0) & (name == "u")))
+            ok = np.isfinite(value) & (((value >= vlo - 1e-9) & (value <= vhi + 1e-9)) | ((value == 0) & (name == "u")))
             if not ok.all():
                 raise ValueError(f"state.{name}[{int(np.argmin(ok))}] = {value[np.argmin(ok)]} is outside its limits")
-        if not np.isfinite(state.tau).all():
-            raise ValueError("state.tau is not finite")
-        self._set(np.concatenate([state.u, state.alpha]).astype(float).tolist(), state.tau.astype(float).tolist())
+        if not (np.isfinite(state.tau).all() and np.isfinite(lam).all()):
+            raise ValueError("state.tau or state.lam is not finite")
+        search = SearchState() if state.search is None else SearchState.from_list(state.search.tolist(), m)
+        z = self._wrapped(np.concatenate([state.u, state.alpha]).astype(float).tolist())
+        self._set(z, state.tau.astype(float).tolist(), lam.tolist(), search)
 
     @property
     def weights(self) -> Weights:
@@ -154,6 +213,9 @@ class Allocator:
     @weights.setter
     def weights(self, weights: Weights) -> None:
         self._sqp.set_weights(check_weights(weights, self._m))
+        if self._search is not None:
+            self._search.set_weights(weights)
+            self._search_state = SearchState()  # what it found was for other weights
 
     def set_weights(self, **changes: float | tuple[float, ...]) -> None:
         self.weights = replace(self.weights, **changes)  # type: ignore[arg-type]
@@ -180,6 +242,7 @@ class Allocator:
                     # recovered thruster whose u_min > 0 restarts at u_min).
                     lo[i] = hi[i] = min(max(z[i], self._z_min[i]), self._z_max[i])
                     inside = False
+        healthy = None
         if faults is not None and any(faults):
             for i, faulted in enumerate(faults):
                 if faulted:
@@ -188,13 +251,23 @@ class Allocator:
                     lo[i] = hi[i] = 0.0
                     lo[m + i] = hi[m + i] = z[m + i]
             inside = False
-        return SampleBounds(lo, hi, inside)
+            healthy = tuple(not f for f in faults)
+        bounds = SampleBounds(lo, hi, inside, healthy)
+        if self._thrust_rate_limited:
+            free_lo, free_hi = self._z_min[:m], self._z_max[:m]
+            if healthy is not None:
+                free_lo = [v if h else 0.0 for v, h in zip(free_lo, healthy, strict=False)]
+                free_hi = [v if h else 0.0 for v, h in zip(free_hi, healthy, strict=False)]
+            bounds.u_lo_free, bounds.u_hi_free = free_lo, free_hi
+        return bounds
 
     def _command(self, tau: ArrayLike) -> tuple[list[float], int]:
         """The command this sample acts on: non-finite rejected (last accepted kept), absurd clamped."""
         status = 0  # Status bits as a plain int on the hot path (IntFlag arithmetic costs ~1 us a step)
-        arr = tau if isinstance(tau, np.ndarray) and tau.dtype == np.float64 else np.asarray(tau, float)
-        t = arr.reshape(3).tolist()
+        if isinstance(tau, np.ndarray) and tau.dtype == np.float64 and tau.shape == (3,):
+            t = tau.tolist()
+        else:
+            t = _vector(tau, 3, "tau (X [N], Y [N], N [N m])")
         isfinite = math.isfinite
         if not (isfinite(t[0]) and isfinite(t[1]) and isfinite(t[2])):
             status |= _REJECTED
@@ -205,50 +278,116 @@ class Allocator:
             t = [min(max(x, -lim), lim) for x, lim in zip(t, self._tau_limit, strict=False)]
         return t, status
 
+    def _faults(self, faults: ArrayLike | None) -> list[bool] | None:
+        """Fault flags as m bools. Booleans, or the numbers 0 and 1; anything else (a string, NaN, 0.5) is
+        not a fault flag and raises ValueError rather than being read by truthiness."""
+        if faults is None:
+            return None
+        if isinstance(faults, np.ndarray) and faults.dtype == np.bool_ and faults.shape == (self._m,):
+            return faults.tolist()
+        arr = np.asarray(faults)
+        if arr.shape != (self._m,):
+            raise ValueError(f"faults must be {self._m} flags (one per thruster), got shape {arr.shape}")
+        if arr.dtype == np.bool_:
+            return arr.tolist()
+        if arr.dtype.kind in "iuf" and np.all((arr == 0) | (arr == 1)):
+            return (arr == 1).tolist()
+        raise ValueError(f"faults must be booleans (or 0/1), got {faults!r}")
+
+    def _lin_for(self, healthy: tuple[bool, ...] | None) -> Linearisation:
+        """The linearisation at the current azimuths with det(B B^T) over this sample's healthy thrusters."""
+        lin = self._lin
+        if lin.healthy != healthy and not (healthy is None and lin.healthy is None):
+            lin = self._sqp.layout.linearise(self._z[self._m :], healthy)
+        return lin
+
+    def _migrate(
+        self, z_k: list[float], bounds: SampleBounds, s: SearchState
+    ) -> tuple[list[float], SampleBounds, bool]:
+        """Turn the azimuths toward the search's target at their rate limit, pinned there for this sample
+        (configuration.py). Those that have arrived stay pinned at the target until all have (released
+        one by one, the QP would move them away and the migration would pull them back: a 2-cycle); then
+        the target is cleared and the per-sample SQP takes over."""
+        m = self._m
+        assert s.target is not None
+        lo, hi, z = list(bounds.lo), list(bounds.hi), list(z_k)
+        moving = False
+        for i, target in enumerate(s.target):
+            if lo[m + i] >= hi[m + i]:
+                continue  # fixed or faulted
+            a = z[m + i]
+            delta = wrap_angle(target - a) if self._full_circle[i] else target - a
+            new = min(max(a + delta, lo[m + i]), hi[m + i])
+            moving = moving or abs(delta) > ARRIVED
+            z[m + i] = lo[m + i] = hi[m + i] = new
+        if not moving:
+            s.target = None
+            return z_k, bounds, False
+        return z, replace(bounds, lo=lo, hi=hi), True
+
     def qp(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> tuple[QPProblem, Array]:
         """The (scaled) QP the next step would solve first, and its scaling: for tests and benchmarks."""
         t, _ = self._command(tau)
-        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(self._m).tolist()
-        bounds = self._bounds(f, self.vessel.sample_time if dt is None else float(dt))
+        bounds = self._bounds(self._faults(faults), self.vessel.sample_time if dt is None else float(dt))
         z_k = self._z if bounds.contain_state else _clip(self._z, bounds)
-        problem, scaling = self._sqp.build(t, self._lin, z_k, self._z[self._m :], bounds)
+        lin = self._lin_for(bounds.healthy)
+        problem, scaling = self._sqp.build(t, lin, z_k, self._z[self._m :], bounds, self._lam)
         return problem, np.array(scaling)
 
     def step(self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None) -> Allocation:
+        """One sample: the command tau = (X [N], Y [N], N [N m]), optional fault flags (m bools), the step
+        size dt [s] (default the vessel's sample time; rate limits scale with it).
+
+        Never raises for a bad command (non-finite: rejected, absurd: clamped; both flagged in status) and
+        never returns NaN or an out-of-limit (u, alpha). Raises ValueError only for arguments of the wrong
+        shape or type, and for a dt that is not finite and > 0.
+        """
         m = self._m
         dt = self.vessel.sample_time if dt is None else float(dt)
         if not (math.isfinite(dt) and dt > 0):
             raise ValueError(f"step size must be finite and > 0, got {dt}")
-        f = None if faults is None else np.asarray(faults, dtype=bool).reshape(m).tolist()
+        f = self._faults(faults)
         t, status = self._command(tau)
         if f is not None and all(f):
             status |= _ALL_FAULTED
 
         bounds = self._bounds(f, dt)
         alpha_prev = self._z[m:]
-        lin = self._lin  # at alpha_prev, computed when the previous sample finished
+        # At alpha_prev, computed when the previous sample finished (det over this sample's healthy set).
+        lin = self._lin_for(bounds.healthy)
         z_k = self._z if bounds.contain_state else _clip(self._z, bounds)
+        lam = self._lam
+        search = self._search
+        moved = False
+        if search is not None:
+            if search.changed(self._search_state, t, bounds.healthy):
+                search.begin(self._search_state, t, bounds.healthy, z_k, lam)
+            if self._search_state.target is not None:
+                z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state)
+                if moved:
+                    status |= _MIGRATING
+        z_k, bounds, repositioned = self._sqp.reposition_idle(lin, z_k, bounds, lam, self._full_circle)
+        if repositioned or moved:
+            lin = self._sqp.layout.linearise(z_k[m:], bounds.healthy)
         iterations = 0
-        solver_status = "not_run"
-        for it in range(self.sqp_iterations):
-            if it > 0:
-                lin = self._sqp.layout.linearise(z_k[m:])
-            res = self._sqp(t, lin, z_k, alpha_prev, bounds)
+        solver_status, path = "not_run", "held"
+        for _ in range(self.sqp_iterations):
+            res = self._sqp(t, lin, z_k, alpha_prev, bounds, lam)
             iterations += res.qp.iterations
-            solver_status = res.qp.status
+            solver_status, path = res.qp.status, res.path
             if not res.qp.ok:
                 status |= _FALLBACK
+            elif not res.qp.exact:
+                status |= _INEXACT
+            change = max(abs(a - b) for a, b in zip(res.z, z_k, strict=False))
+            z_k, lin, lam = res.z, res.lin, res.lam
+            if path == "held" or change < 1e-12 * self._u_scale:
                 break
-            if self.sqp_iterations > 1:
-                moved = max(abs(a - b) for a, b in zip(res.z, z_k, strict=False))
-                z_k = res.z
-                if moved < 1e-12 * max(self._z_max):
-                    break
-            else:
-                z_k = res.z
 
-        u, alpha = z_k[:m], z_k[m:]
-        lin = self._sqp.layout.linearise(alpha)
+        u = z_k[:m]
+        if self._any_full_circle:
+            z_k = self._wrapped(z_k)
+            lin = self._sqp.layout.linearise(z_k[m:], bounds.healthy)
         ax = ay = an = power = 0.0
         for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=False):
             ax += b0 * ui
@@ -260,10 +399,12 @@ class Allocator:
         lx, ly, ln = self._saturation
         if abs(slack[0]) > lx or abs(slack[1]) > ly or abs(slack[2]) > ln:
             status |= _SATURATED
-        self._z, self._tau, self._lin = z_k, t, lin
+        self._z, self._tau, self._lin, self._lam = z_k, t, lin, lam
+        if search is not None:
+            search.advance(self._search_state, z_k)
         return Allocation(
             u=np.array(u),
-            alpha=np.array(alpha),
+            alpha=np.array(z_k[m:]),
             tau=np.array([ax, ay, an]),
             slack=np.array(slack),
             power=power,
@@ -271,6 +412,7 @@ class Allocator:
             status=_STATUS[status],
             solver_status=solver_status,
             iterations=iterations,
+            path=path,
         )
 
 
@@ -290,3 +432,21 @@ def check_weights(w: Weights, m: int) -> Weights:
 
 def _clip(z: list[float], bounds: SampleBounds) -> list[float]:
     return [min(max(zi, lo), hi) for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=True)]
+
+
+def _vector(values: ArrayLike, n: int, what: str) -> list[float]:
+    """values as n floats, or ValueError saying what was expected."""
+    try:
+        arr = np.asarray(values, dtype=float)
+    except (TypeError, ValueError) as exc:
+        raise ValueError(f"{what} must be {n} numbers, got {values!r}") from exc
+    if arr.shape != (n,):
+        raise ValueError(f"{what} must be {n} numbers, got shape {arr.shape}")
+    return arr.tolist()
+
+
+def _finite_vector(values: ArrayLike, n: int, what: str) -> Array:
+    arr = np.array(_vector(values, n, what))
+    if not np.isfinite(arr).all():
+        raise ValueError(f"{what} must be finite, got {arr.tolist()}")
+    return arr

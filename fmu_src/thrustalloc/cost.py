@@ -22,7 +22,7 @@ def power_gradient(u: Array, k: Array) -> Array:
 
 
 def power_curvature(u: Array, k: Array, smoothing: float) -> Array:
-    """Curvature used in the QP's quadratic model of W_i about u_0.
+    """W''_i used in the QP's quadratic model W' du + W'' du^2 of W_i about u_0 (the majoriser: sqp.py).
 
     The exact d2W/du2 = 0.75 k |u|^{-1/2} is infinite at u = 0 (every thruster starting or passing through
     zero thrust), which would freeze u there. Decision: evaluate it at max(|u|, smoothing), a thrust well
@@ -34,12 +34,12 @@ def power_curvature(u: Array, k: Array, smoothing: float) -> Array:
 
 
 class PowerModel:
-    """power_gradient and 1/sqrt(power_curvature) (the QP's thrust scaling), in plain floats for the
-    per-sample hot path (see effectiveness.Layout for why); the same formulas as above, tested against
-    them."""
+    """power_gradient and 1/sqrt(2 power_curvature) (the QP's thrust scaling: its Hessian is 2 W''), in
+    plain floats for the per-sample hot path (see effectiveness.Layout for why); the same formulas as
+    above, tested against them."""
 
     def __init__(self, k: Array, smoothing: float) -> None:
-        self._coef = [(1.5 * kk, 1.0 / math.sqrt(0.75 * kk)) for kk in np.asarray(k, float).tolist()]
+        self._coef = [(1.5 * kk, 1.0 / math.sqrt(1.5 * kk)) for kk in np.asarray(k, float).tolist()]
         self._sqrt_smoothing = math.sqrt(smoothing)
 
     def gradient_and_scale(self, u: list[float]) -> tuple[list[float], list[float]]:

@@ -87,6 +87,7 @@ class Linearisation:
     det: float
     det_grad: list[float]
     trace: float  # det <= (trace/3)^3 gives det its natural scale
+    healthy: tuple[bool, ...] | None = None  # thrusters in B B^T (None: all)
 
 
 class Layout:
@@ -100,7 +101,9 @@ class Layout:
     def __init__(self, x: Array, y: Array) -> None:
         self.xy = list(zip(np.asarray(x, float).tolist(), np.asarray(y, float).tolist(), strict=True))
 
-    def linearise(self, alpha: list[float]) -> Linearisation:
+    def linearise(self, alpha: list[float], healthy: tuple[bool, ...] | None = None) -> Linearisation:
+        """B, dB/dalpha at alpha; det(B B^T) and its gradient over the healthy thrusters only (a faulted
+        thruster gives no force, so the configuration it would make is not one the penalty should steer)."""
         cos, sin = math.cos, math.sin
         b: list[Column] = []
         db: list[Column] = []
@@ -109,7 +112,9 @@ class Layout:
             b.append((c, s, x * s - y * c))
             db.append((-s, c, y * s + x * c))
         m00 = m01 = m02 = m11 = m12 = m22 = 0.0
-        for b0, b1, b2 in b:
+        for i, (b0, b1, b2) in enumerate(b):
+            if healthy is not None and not healthy[i]:
+                continue
             m00 += b0 * b0
             m01 += b0 * b1
             m02 += b0 * b2
@@ -125,4 +130,6 @@ class Layout:
                    + b2 * (c02 * d0 + c12 * d1 + c22 * d2))
             for (b0, b1, b2), (d0, d1, d2) in zip(b, db, strict=False)
         ]
-        return Linearisation(list(alpha), b, db, det, grad, m00 + m11 + m22)
+        if healthy is not None:
+            grad = [g if h else 0.0 for g, h in zip(grad, healthy, strict=False)]
+        return Linearisation(list(alpha), b, db, det, grad, m00 + m11 + m22, healthy)

@@ -1,20 +1,58 @@
 """One SQP iteration: linearise criterion (3) and constraint (4) at (alpha_k, u_k), build QP (8)-(12),
-solve it with a pluggable backend, and recover a solution that meets every limit exactly.
+solve it with a pluggable backend, and accept a step along its solution that meets every limit exactly
+and does not increase the merit function.
 
-QP variables x = (du, dalpha, s), relative to the linearisation point. Decisions where the paper is
-silent or loose:
-- (8) prints the second-order power term as W'' du^2; the Taylor model is 1/2 W'' du^2, used here
-  (the paper's form would double the curvature and halve every Newton step on the thrust).
-- W'' is infinite at u = 0: see cost.power_curvature.
-- An idle thruster (u_k = 0) has a zero column u_k dB/dalpha in (9): the QP sees no use in turning it,
-  so it stays idle wherever it points (e.g. splayed by the penalty to where its thrust would add the
-  wrong yaw) while the command goes unattained. Unidirectional thrusters (u_min >= 0) are therefore
-  linearised at max(u_k, power_smoothing): the QP sees which way turning would help, at the price of
-  a prediction error of at most power_smoothing * |dalpha| (~2 N here) that the next sample corrects.
+QP variables x = (du, dalpha, s), relative to the linearisation point. The merit function is criterion
+(3) itself with the slack eliminated, s = tau - B(alpha) u (s is free, so this is the same problem):
+
+    phi(u, alpha) = sum k|u|^{3/2} + s' Q s + (alpha - alpha_prev)' Omega (alpha - alpha_prev) + rho/(eps + det)
+
+Decisions where the paper is silent, loose or not enough for an arbitrary vessel:
+- Power curvature: (8) as printed, W' du + W'' du^2 (Hessian 2 W''), is the tangent *majoriser* of
+  k|u|^{3/2} (|u|^{3/2} = (u^2)^{3/4} is concave in u^2), so the thrust step never overshoots. The Taylor
+  model 1/2 W'' du^2 is Newton's: on k|u|^{3/2} it maps u to exactly -u, so a reversible thruster near
+  zero thrust flips sign every sample forever. W'' is infinite at u = 0: see cost.power_curvature.
+- Azimuth curvature: (9) drops the second-order term of B(alpha) u, whose contribution to the Hessian of
+  the Lagrangian is u_i lambda' b_i (lambda = 2 Q s, the force rows' multipliers). At an optimum it is
+  W'(u_i) u_i = 1.5 k |u_i|^{3/2} > 0: without it the QP has only Omega in alpha, so with small Omega the
+  azimuths 2-cycle at the full rate step. We add max(0, u_i lambda' b_i) with lambda from the previous
+  QP, plus the positive (Gauss-Newton) part of the penalty's curvature; Omega is then a wear/damping
+  weight, not a stability requirement.
+- Line search: the QP's solution d is a descent direction of phi (its model has phi's gradient and is
+  convex), and the step z_k + t d, t = 1, 1/2, ..., is accepted at the first t with sufficient decrease
+  (Armijo on the QP's predicted decrease). With a constant command phi then decreases every sample, so
+  the allocator cannot cycle. The trial point's linearisation is the next sample's, so t = 1 costs one
+  merit evaluation.
+- Second-order correction: Q is large (the force must be met), so the force error the linearisation
+  (9) leaves at second order in dalpha (~ u l dalpha^2 / 2), squared and weighted by Q, rejects full
+  steps that are good (the Maratos effect: convergence at a small fraction of the rate limit). At the
+  trial azimuths the force is linear in u, so each trial point's thrust is corrected by the QP's own
+  weighted least-squares step that puts back the force the QP planned (`_thrust_correction`) before phi
+  is evaluated.
+- An idle thruster (u_k = 0) has a zero column u_k dB/dalpha in (9): the QP sees no use in turning it.
+  If its thrust would help where it points (lambda' b_i > 0) the QP gives it thrust and the column is
+  there next sample. If not, an idle unidirectional azimuth sits at a true local minimum of phi (no
+  small change of (u_i, alpha_i) helps), where a descent method stays for ever: such a thruster is
+  turned, at its rate limit and before the QP, toward the direction argmax lambda' b_i(alpha) where its
+  thrust helps most (`reposition_idle`), as a real system points a standby thruster. Only while the
+  command is not met: otherwise where an idle azimuth points is for the penalty (and the global search)
+  to decide, and two rules for the same azimuth would fight. (An earlier
+  version linearised idle thrusters at a virtual thrust instead: a model phi does not have, whose steps
+  the line search then rejected for good.)
+- Rate-limited thrust: where the thrust may change only slowly, the QP would turn the azimuths to
+  produce at once what the thrust cannot yet (and turn them back as it ramps): 1-2 deg of swing at
+  every command update of a DP controller, wear for a transient. Decision: the azimuth step is the one
+  the QP chooses with the thrust-rate limits lifted (magnitude limits kept); if that step's thrust
+  breaks a thrust-rate limit, the QP is solved again with the azimuths pinned there and the real
+  thrust bounds (two QPs only in that case). The force error while the thrust ramps is reported.
 - With more than one iteration per sample the azimuth term stays (alpha - alpha_prev)' Omega (...) about
   the previous *sample*, and the rate bounds stay relative to it: iterations refine, they do not add rate.
 - The QP is scaled (x = S x~ with S = diag(1/sqrt(H))) so every backend sees H = I whatever the
   vessel's units; the slack keeps it always feasible.
+- A failed QP (no usable solution) is handed to the alternate backend (DAQP for OSQP and the other way
+  round: they fail on different problems); if that fails too, the step is the QP's equality-constrained
+  minimiser (a damped least-squares step, damping 1/(2Q) from the slack) with the bounds by projection,
+  put through the same line search: the output keeps tracking the command, never freezes.
 - The per-sample arithmetic is plain Python floats (see effectiveness.Layout); numpy arrays exist only
   at the backend's interface.
 """
@@ -22,19 +60,21 @@ silent or loose:
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
 
-from .cost import PowerModel, singularity_slope
-from .effectiveness import Layout, Linearisation, manipulability, manipulability_hessian
+from .cost import PowerModel
+from .effectiveness import Layout, Linearisation
+from .escape import EscapeDirection
 from .qp import QPBackend, QPProblem, QPSolution
 from .vessel import Vessel, Weights
 
 Array = NDArray[np.float64]
 
-ESCAPE_LOOKAHEAD = math.radians(10.0)  # how far ahead the escape compares candidate directions
+ARMIJO = 1e-4  # sufficient-decrease fraction of the QP's predicted decrease
+MAX_HALVINGS = 8  # t down to 1/256; below that the step is not worth taking
 
 
 @dataclass(slots=True)
@@ -44,101 +84,42 @@ class SampleBounds:
     lo: list[float]  # 2m
     hi: list[float]  # 2m
     contain_state: bool = False  # the previous sample's z is known to lie within [lo, hi]
+    healthy: tuple[bool, ...] | None = None  # thrusters not faulted this sample (None: all)
+    # Thrust bounds without the thrust-rate limits (magnitude and faults only), when those limits apply:
+    # the azimuths are chosen against these (module docstring, "rate-limited thrust").
+    u_lo_free: list[float] | None = None
+    u_hi_free: list[float] | None = None
 
 
 @dataclass(slots=True)
 class StepResult:
     z: list[float]  # (u, alpha), inside the sample's bounds
+    lin: Linearisation  # at z's azimuths (the next sample's linearisation point)
     qp: QPSolution
-
-
-def penalty_gradient(
-    vessel: Vessel, weights: Weights, lin: Linearisation, bounds: SampleBounds, escape: EscapeDirection | None = None
-) -> list[float]:
-    """Gradient of rho/(eps + det(B B^T)) at alpha_k, with an escape from exactly singular points.
-
-    At a singular configuration that is a stationary point of det (e.g. all azimuths equal in the paper's
-    layout) the gradient is exactly zero: the penalty has its peak there, and a method that only sees the
-    first-order term never leaves. There we take the gradient one rate-limited step away along a
-    direction of positive curvature of det (eigenvectors of its Hessian over the thrusters that may
-    move). Directions that grow equally fast at second order can lead to very different configurations
-    (in the paper's layout one of them tops out at det ~ 6 m^2, another passes 1000 m^2), so each
-    candidate, with either sign, is compared by det a look-ahead distance away and the largest wins.
-    Deterministic for a given state.
-    """
-    det, grad = lin.det, lin.det_grad
-    scale = (lin.trace / 3.0) ** 3
-    if det < 1e-9 * scale:
-        m = vessel.m
-        a_lo, a_hi = np.array(bounds.lo[m:]), np.array(bounds.hi[m:])
-        step = 0.5 * (a_hi - a_lo)
-        if float(np.abs(grad) @ step) < 1e-12 * scale and np.any(step > 0):
-            alpha = np.array(lin.alpha)
-            direction = (escape or EscapeDirection(vessel))(alpha, step > 0)
-            probe = np.clip(alpha + step * direction, a_lo, a_hi)
-            det, g = manipulability(probe, vessel.x, vessel.y)
-            grad = g.tolist()
-    slope = singularity_slope(det, weights.rho, weights.epsilon)
-    return [slope * gi for gi in grad]
-
-
-class EscapeDirection:
-    """Direction (max-norm 1) out of a singular point: see penalty_gradient.
-
-    Candidates: every positive-curvature eigenvector with both signs and, because the top eigenvalue is
-    often repeated (symmetric layouts) so LAPACK's basis of that plane is arbitrary, 24 directions
-    around the plane of the top two eigenvectors. This costs milliseconds, so the last answer is kept:
-    thrusters held at a singular configuration (e.g. parallel at the sector's edge by a saturating
-    command) would otherwise pay it every sample.
-    """
-
-    def __init__(self, vessel: Vessel) -> None:
-        self.vessel = vessel
-        self._last: tuple[bytes, Array] | None = None
-
-    def __call__(self, alpha: Array, movable: NDArray[np.bool_]) -> Array:
-        key = alpha.tobytes() + movable.tobytes()
-        if self._last is None or self._last[0] != key:
-            self._last = (key, self._compute(alpha, movable))
-        return self._last[1]
-
-    def _compute(self, alpha: Array, movable: NDArray[np.bool_]) -> Array:
-        vessel = self.vessel
-        hess = manipulability_hessian(alpha, vessel.x, vessel.y)[np.ix_(movable, movable)]
-        vals, vecs = np.linalg.eigh(hess)
-        positive = vecs[:, vals > 1e-9 * max(float(np.abs(vals).max()), 1e-300)]
-        candidates = [sign * positive[:, j] for j in range(positive.shape[1]) for sign in (1.0, -1.0)]
-        if positive.shape[1] >= 2:
-            for theta in np.linspace(0.0, 2 * np.pi, 24, endpoint=False):
-                candidates.append(np.cos(theta) * positive[:, -1] + np.sin(theta) * positive[:, -2])
-        best, best_det = np.zeros(vessel.m), 0.0
-        for c in candidates:
-            d = np.zeros(vessel.m)
-            d[movable] = c
-            d /= np.abs(d).max()
-            ahead = np.clip(alpha + ESCAPE_LOOKAHEAD * d, vessel.alpha_min, vessel.alpha_max)
-            det_ahead = manipulability(ahead, vessel.x, vessel.y)[0]
-            if det_ahead > best_det:
-                best, best_det = d, det_ahead
-        return best
+    # "qp" (exact QP), "qp_inexact", "alternate" (the backend failed, the alternate backend solved it),
+    # "fallback" (both failed: least-squares step), "held" (no step decreased phi)
+    path: str
+    lam: list[float]  # multiplier estimate of the three force rows, 2 Q s of the QP solution
+    t: float  # accepted step length (0 when held)
 
 
 class SqpStep:
-    """One SQP iteration for one vessel: build QP (8)-(12) at (alpha_k, u_k), solve, recover.
+    """One SQP iteration for one vessel: build QP (8)-(12) at (alpha_k, u_k), solve, line search.
 
     Everything that depends only on the vessel and the weights is computed once (set_weights).
     """
 
-    def __init__(self, vessel: Vessel, weights: Weights, backend: QPBackend) -> None:
+    def __init__(
+        self, vessel: Vessel, weights: Weights, backend: QPBackend, alternate: QPBackend | None = None
+    ) -> None:
         self.vessel = vessel
         self.backend = backend
+        self.alternate = alternate  # tried when the backend fails, before the least-squares fallback
         self.layout = Layout(vessel.x, vessel.y)
         self._m = m = vessel.m
         self._n = 2 * m + 3
-        ones = np.ones(2 * m + 3)
-        ones.setflags(write=False)  # constant: backends may cache what they derive from it
-        self._ones = ones
         self._unidirectional = (vessel.u_min >= 0.0).tolist()
+        self._k = vessel.k.tolist()
         self._inf = [math.inf] * 3
         self._minus_inf = [-math.inf] * 3
         self._escape = EscapeDirection(vessel)
@@ -147,40 +128,75 @@ class SqpStep:
     def set_weights(self, weights: Weights) -> None:
         self.weights = w = weights
         self._power = PowerModel(self.vessel.k, w.power_smoothing)
+        self._omega = list(w.omega)
         self._two_omega = [2.0 * o for o in w.omega]
-        # The azimuth and slack variables' scaling is constant: their curvatures 2 Omega and 2 Q are.
-        self._s_alpha = [1.0 / math.sqrt(2.0 * o) for o in w.omega]
-        self._s_slack = [1.0 / math.sqrt(2.0 * q) for q in w.Q]
-        # Virtual thrust for idle unidirectional thrusters in (9) (module docstring).
-        self._u_floor = [w.power_smoothing if uni else -math.inf for uni in self._unidirectional]
+        self._q = list(w.Q)
+        self._two_q = [2.0 * q for q in w.Q]
+        self._s_slack = [1.0 / math.sqrt(2.0 * q) for q in w.Q]  # the slack's curvature 2Q is constant
+        # Below this thrust turning an azimuth hardly moves the force, so the QP cannot see it should:
+        # reposition_idle turns it if its thrust would not help where it points (the QP then sheds it).
+        self._idle = w.power_smoothing
+        # lambda = 2 Q s beyond this means the command is not met (allocator.SATURATION_FRACTION of tau_bound)
+        self._lam_saturated = [2.0 * q * 1e-3 * b for q, b in zip(w.Q, self.vessel.tau_bound.tolist(), strict=False)]
 
+    # --- the merit function ------------------------------------------------------------------------
+    def merit(self, tau: list[float], lin: Linearisation, u: list[float], alpha_prev: list[float]) -> float:
+        """phi at (u, lin.alpha): criterion (3) with s = tau - B(alpha) u (module docstring)."""
+        ax = ay = an = power = 0.0
+        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=False):
+            ax += b0 * ui
+            ay += b1 * ui
+            an += b2 * ui
+            au = abs(ui)
+            power += k * au * math.sqrt(au)
+        q0, q1, q2 = self._q
+        s0, s1, s2 = tau[0] - ax, tau[1] - ay, tau[2] - an
+        phi = power + q0 * s0 * s0 + q1 * s1 * s1 + q2 * s2 * s2
+        for o, a, ap in zip(self._omega, lin.alpha, alpha_prev, strict=False):
+            phi += o * (a - ap) * (a - ap)
+        w = self.weights
+        if w.rho:
+            phi += w.rho / (w.epsilon + lin.det)
+        return phi
+
+    # --- the QP ------------------------------------------------------------------------------------
     def build(
-        self, tau: list[float], lin: Linearisation, z_k: list[float], alpha_prev: list[float], bounds: SampleBounds
+        self,
+        tau: list[float],
+        lin: Linearisation,
+        z_k: list[float],
+        alpha_prev: list[float],
+        bounds: SampleBounds,
+        lam: list[float],
     ) -> tuple[QPProblem, list[float]]:
-        """The scaled QP at (u_k, alpha_k) = z_k (lin is evaluated at alpha_k), and its scaling S (x = S x~)."""
-        m, w = self._m, self.weights
+        """The scaled QP at (u_k, alpha_k) = z_k (lin is evaluated at alpha_k), and its scaling S (x = S x~).
+
+        lam: multiplier estimate of the force rows (from the previous QP), for the azimuth curvature."""
+        m = self._m
         u_k = z_k[:m]
         grad_u, s_u = self._power.gradient_and_scale(u_k)
-        s_a, s_q = self._s_alpha, self._s_slack
+        pen, pen_curv = self._penalty(lin, bounds)
+        l0, l1, l2 = lam
+        s_a = []
+        for (b0, b1, b2), ui, tw, pc in zip(lin.b, u_k, self._two_omega, pen_curv, strict=False):
+            lagrangian = ui * (l0 * b0 + l1 * b1 + l2 * b2)  # u_i lambda' b_i (module docstring)
+            s_a.append(1.0 / math.sqrt(tw + (lagrangian if lagrangian > 0.0 else 0.0) + pc))
+        s_q = self._s_slack
         f = [g * s for g, s in zip(grad_u, s_u, strict=False)]
-        pen = penalty_gradient(self.vessel, w, lin, bounds, self._escape) if w.rho else [0.0] * m
         f += [
             (tw * (a - ap) + p) * s
             for tw, a, ap, p, s in zip(self._two_omega, lin.alpha, alpha_prev, pen, s_a, strict=False)
         ]
         f += [0.0, 0.0, 0.0]
-        # Rows of (9): B(alpha_k) du + d(B u)/d(alpha) dalpha + s = tau - B(alpha_k) u_k, with idle
-        # unidirectional thrusters at their virtual thrust in the second block (module docstring).
+        # Rows of (9): B(alpha_k) du + d(B u)/d(alpha) dalpha + s = tau - B(alpha_k) u_k.
         r0, r1, r2 = [], [], []
         d0, d1, d2 = [], [], []
         bu0 = bu1 = bu2 = 0.0
-        for (b0, b1, b2), (e0, e1, e2), ui, su, fl, sa in zip(
-            lin.b, lin.db, u_k, s_u, self._u_floor, s_a, strict=False
-        ):
+        for (b0, b1, b2), (e0, e1, e2), ui, su, sa in zip(lin.b, lin.db, u_k, s_u, s_a, strict=False):
             r0.append(b0 * su)
             r1.append(b1 * su)
             r2.append(b2 * su)
-            wa = (ui if ui > fl else fl) * sa
+            wa = ui * sa
             d0.append(e0 * wa)
             d1.append(e1 * wa)
             d2.append(e2 * wa)
@@ -196,18 +212,274 @@ class SqpStep:
         lower, upper = np.array(lo_x + self._minus_inf + b_eq), np.array(hi_x + self._inf + b_eq)
         n = self._n
         problem = QPProblem(
-            h=self._ones, f=np.array(f), a_eq=np.array(rows), b_eq=lower[n:], lb=lower[:n], ub=upper[:n],
+            h=np.ones(n), f=np.array(f), a_eq=np.array(rows), b_eq=lower[n:], lb=lower[:n], ub=upper[:n],
             lower=lower, upper=upper,
         )
         return problem, scaling
 
-    def __call__(
-        self, tau: list[float], lin: Linearisation, z_k: list[float], alpha_prev: list[float], bounds: SampleBounds
-    ) -> StepResult:
-        """Build, solve, recover. On a failed solve it returns the linearisation point (inside bounds)."""
-        problem, scaling = self.build(tau, lin, z_k, alpha_prev, bounds)
+    def _penalty(self, lin: Linearisation, bounds: SampleBounds) -> tuple[list[float], list[float]]:
+        """Gradient of rho/(eps + det) at alpha_k (or one step along the escape direction when alpha_k is
+        an exactly singular stationary point: see escape.py), and the diagonal of its Gauss-Newton
+        curvature rho''(det) (d det/d alpha_i)^2 >= 0."""
+        w, m = self.weights, self._m
+        if not w.rho:
+            return [0.0] * m, [0.0] * m
+        healthy = list(bounds.healthy) if bounds.healthy is not None else [True] * m
+        probe = self._escape.probe(lin, bounds.lo[m:], bounds.hi[m:], healthy)
+        at = probe or lin
+        e = w.epsilon + at.det
+        slope = -w.rho / (e * e)
+        curv = 2.0 * w.rho / (e * e * e)
+        return [slope * g for g in at.det_grad], [curv * g * g for g in at.det_grad]
+
+    def _solve(self, problem: QPProblem, scaling: list[float], z_k: list[float], bounds: SampleBounds) -> QPSolution:
+        """The backend's solution, with the azimuths chosen against the thrust bounds without their rate
+        limits when those apply (module docstring): problem's bounds are updated to what was solved."""
+        if bounds.u_lo_free is None or bounds.u_hi_free is None:
+            return self.backend.solve(problem)
+        m = self._m
+        lb, ub = problem.lb.copy(), problem.ub.copy()
+        for i in range(m):
+            problem.lb[i] = (bounds.u_lo_free[i] - z_k[i]) / scaling[i]
+            problem.ub[i] = (bounds.u_hi_free[i] - z_k[i]) / scaling[i]
+        _restack(problem)
+        free = self.backend.solve(problem)
+        x = free.x
+        if not free.ok or all(lb[i] - 1e-9 <= x[i] <= ub[i] + 1e-9 for i in range(m)):
+            problem.lb[:m], problem.ub[:m] = lb[:m], ub[:m]
+            _restack(problem)
+            return free if free.ok else self.backend.solve(problem)
+        # The thrust cannot follow at once: keep those azimuths, solve for the thrust within its rate.
+        problem.lb[:m], problem.ub[:m] = lb[:m], ub[:m]
+        pinned = np.clip(x[m : 2 * m], lb[m : 2 * m], ub[m : 2 * m])
+        problem.lb[m : 2 * m] = pinned
+        problem.ub[m : 2 * m] = pinned
+        _restack(problem)
         sol = self.backend.solve(problem)
-        z = [zi + xi * si for zi, xi, si in zip(z_k, sol.x.tolist(), scaling, strict=False)] if sol.ok else z_k
-        # The one place every limit is enforced: whatever the solver's tolerance, the result is inside.
-        z = [lo if zi < lo else hi if zi > hi else zi for zi, lo, hi in zip(z, bounds.lo, bounds.hi, strict=False)]
-        return StepResult(z=z, qp=sol)
+        problem.lb[m : 2 * m], problem.ub[m : 2 * m] = lb[m : 2 * m], ub[m : 2 * m]
+        _restack(problem)
+        if sol.ok and _model_decrease(problem, sol.x.tolist(), self._q) > 0.0:
+            return sol
+        # Pinned there, the model does not decrease (so the step would not be a descent direction of
+        # phi): the plain QP after all.
+        return self.backend.solve(problem)
+
+    def reposition_idle(
+        self, lin: Linearisation, z_k: list[float], bounds: SampleBounds, lam: list[float], full_circle: list[bool]
+    ) -> tuple[list[float], SampleBounds, bool]:
+        """While the command is not met, turn idle unidirectional azimuths (thrust at most power_smoothing)
+        that point where their thrust would not help toward where it helps most (module docstring),
+        pinning them there for this sample. Returns (z_k, bounds, moved)."""
+        m = self._m
+        l0, l1, l2 = lam
+        if not any(abs(li) > lim for li, lim in zip(lam, self._lam_saturated, strict=False)):
+            # The command is met (lambda = 2 Q s is small): where idle azimuths point is then a matter of
+            # the criterion's other terms (the penalty), which the QP and the global search weigh.
+            return z_k, bounds, False
+        moved = False
+        lo, hi = bounds.lo, bounds.hi
+        for i, ((b0, b1, b2), (x, y)) in enumerate(zip(lin.b, self.layout.xy, strict=False)):
+            a_lo, a_hi = lo[m + i], hi[m + i]
+            if not self._unidirectional[i] or z_k[i] > self._idle or hi[i] <= 0.0 or a_lo >= a_hi:
+                continue  # reversible, loaded, held at zero (fault) or not free to turn
+            if l0 * b0 + l1 * b1 + l2 * b2 > 0.0:
+                continue  # its thrust already helps where it points: the QP will use it
+            # lambda' b(alpha) = c cos(alpha) + d sin(alpha), largest at atan2(d, c).
+            c, d = l0 - l2 * y, l1 + l2 * x
+            if c == 0.0 and d == 0.0:
+                continue
+            best = math.atan2(d, c)
+            a = z_k[m + i]
+            if full_circle[i]:
+                target = a + math.remainder(best - a, 2.0 * math.pi)  # the shorter way round
+            else:
+                v = self.vessel
+                target = _best_in_sector(best, c, d, float(v.alpha_min[i]), float(v.alpha_max[i]), a)
+            new = min(max(target, a_lo), a_hi)
+            if new != a:
+                if not moved:
+                    z_k, lo, hi = list(z_k), list(lo), list(hi)
+                    moved = True
+                z_k[m + i] = lo[m + i] = hi[m + i] = new
+        if not moved:
+            return z_k, bounds, False
+        return z_k, replace(bounds, lo=lo, hi=hi), True
+
+    # --- one iteration -----------------------------------------------------------------------------
+    def __call__(
+        self,
+        tau: list[float],
+        lin: Linearisation,
+        z_k: list[float],
+        alpha_prev: list[float],
+        bounds: SampleBounds,
+        lam: list[float],
+    ) -> StepResult:
+        """Build, solve, line search. The result always lies inside the sample's bounds."""
+        m = self._m
+        problem, scaling = self.build(tau, lin, z_k, alpha_prev, bounds, lam)
+        sol = self._solve(problem, scaling, z_k, bounds)
+        if sol.ok:
+            x = sol.x.tolist()
+            path = "qp" if sol.exact else "qp_inexact"
+        else:
+            other = self.alternate.solve(problem) if self.alternate is not None else sol
+            if other.ok:
+                x, path = other.x.tolist(), "alternate"
+            else:
+                x, path = _equality_step(problem, m).tolist(), "fallback"
+        s_q = self._s_slack
+        new_lam = [tq * xs * sq for tq, xs, sq in zip(self._two_q, x[2 * m :], s_q, strict=False)]
+        r = problem.b_eq.tolist()
+        predicted = _model_decrease(problem, x, self._q)
+        d = [xi * si for xi, si in zip(x[: 2 * m], scaling, strict=False)]
+        # The force the QP plans at t = 1 (tau minus its slack); at step t it plans tau - (1-t) r - t s_qp.
+        s_qp = [xs * sq for xs, sq in zip(x[2 * m :], s_q, strict=False)]
+        s_u = scaling[:m]
+        healthy = bounds.healthy
+        phi0 = self.merit(tau, lin, z_k[:m], alpha_prev)
+        lo, hi = bounds.lo, bounds.hi
+        t = 1.0
+        best: tuple[float, float, list[float], Linearisation] | None = None
+        for _ in range(MAX_HALVINGS + 1):
+            # Clipping is the one place every limit is enforced: whatever the solver's tolerance.
+            z = [
+                lo_i if v < lo_i else hi_i if v > hi_i else v
+                for v, lo_i, hi_i in ((zi + t * di, l_, h_) for zi, di, l_, h_ in zip(z_k, d, lo, hi, strict=False))
+            ]
+            lin_t = self.layout.linearise(z[m:], healthy)
+            planned = [tau_j - (1.0 - t) * r_j - t * s_j for tau_j, r_j, s_j in zip(tau, r, s_qp, strict=False)]
+            z[:m] = _thrust_correction(lin_t, z[:m], planned, s_u, self._s_slack, lo, hi)
+            phi = self.merit(tau, lin_t, z[:m], alpha_prev)
+            # Strict decrease: a step phi cannot tell from rounding is not taken (the point is converged),
+            # so not even a rounding-level cycle is possible.
+            if phi < phi0 - ARMIJO * t * (predicted if predicted > 0.0 else 0.0):
+                return StepResult(z, lin_t, sol, path, new_lam, t)
+            if best is None or phi < best[0]:
+                best = (phi, t, z, lin_t)
+            t *= 0.5
+        if best is not None and best[0] < phi0:
+            # No sufficient decrease (the model's idle-thruster or escape terms are not phi's), but a decrease.
+            return StepResult(best[2], best[3], sol, path, new_lam, best[1])
+        z = [lo_i if v < lo_i else hi_i if v > hi_i else v for v, lo_i, hi_i in zip(z_k, lo, hi, strict=False)]
+        return StepResult(z, self.layout.linearise(z[m:], healthy), sol, "held", list(lam), 0.0)
+
+
+def _model_decrease(p: QPProblem, x: list[float], q: list[float]) -> float:
+    """Decrease of the QP model from d = 0 (where the slack is the whole residual b_eq) to x."""
+    model0 = sum(qj * rj * rj for qj, rj in zip(q, p.b_eq.tolist(), strict=False))
+    return model0 - sum(0.5 * xi * xi + fi * xi for xi, fi in zip(x, p.f.tolist(), strict=False))
+
+
+def _restack(p: QPProblem) -> None:
+    """Refresh the stacked bounds (lower, upper) after lb/ub changed."""
+    n = p.lb.size
+    if p.lower is not None and p.upper is not None:
+        p.lower[:n] = p.lb
+        p.upper[:n] = p.ub
+
+
+def _thrust_correction(
+    lin: Linearisation, u: list[float], planned: list[float], s_u: list[float], s_q: list[float],
+    lo: list[float], hi: list[float],
+) -> list[float]:
+    """u + du with B du = planned - B u in the QP's weighted least-squares sense (thrust weights 1/s_u^2,
+    force error weights 1/s_q^2 = 2Q), clipped to the thrust bounds: the second-order correction."""
+    e0 = e1 = e2 = 0.0
+    g00 = g01 = g02 = g11 = g12 = g22 = 0.0
+    for (b0, b1, b2), ui, su in zip(lin.b, u, s_u, strict=False):
+        e0 += b0 * ui
+        e1 += b1 * ui
+        e2 += b2 * ui
+        w = su * su
+        g00 += w * b0 * b0
+        g01 += w * b0 * b1
+        g02 += w * b0 * b2
+        g11 += w * b1 * b1
+        g12 += w * b1 * b2
+        g22 += w * b2 * b2
+    e0, e1, e2 = planned[0] - e0, planned[1] - e1, planned[2] - e2
+    g00 += s_q[0] * s_q[0]
+    g11 += s_q[1] * s_q[1]
+    g22 += s_q[2] * s_q[2]
+    # y = G^{-1} e by the adjugate (G is symmetric positive definite: the slack terms keep it so).
+    c00, c01, c02 = g11 * g22 - g12 * g12, g02 * g12 - g01 * g22, g01 * g12 - g02 * g11
+    c11, c12, c22 = g00 * g22 - g02 * g02, g01 * g02 - g00 * g12, g00 * g11 - g01 * g01
+    det = g00 * c00 + g01 * c01 + g02 * c02
+    if not det > 0.0:
+        return u
+    y0 = (c00 * e0 + c01 * e1 + c02 * e2) / det
+    y1 = (c01 * e0 + c11 * e1 + c12 * e2) / det
+    y2 = (c02 * e0 + c12 * e1 + c22 * e2) / det
+    out = []
+    for (b0, b1, b2), ui, su, lo_i, hi_i in zip(lin.b, u, s_u, lo, hi, strict=False):
+        v = ui + su * su * (b0 * y0 + b1 * y1 + b2 * y2)
+        out.append(lo_i if v < lo_i else hi_i if v > hi_i else v)
+    return out
+
+
+def _best_in_sector(best: float, c: float, d: float, a_min: float, a_max: float, a: float) -> float:
+    """Within [a_min, a_max], the angle where c cos + d sin is largest (best + 2 pi k if inside, else the
+    better edge), the nearest to a among equals."""
+    k0 = math.ceil((a_min - best) / (2.0 * math.pi))
+    inside = [best + 2.0 * math.pi * k for k in range(k0, k0 + 3) if a_min <= best + 2.0 * math.pi * k <= a_max]
+    if inside:
+        return min(inside, key=lambda t: abs(t - a))
+    return max((a_min, a_max), key=lambda t: c * math.cos(t) + d * math.sin(t))
+
+
+def _equality_step(p: QPProblem, m: int) -> Array:
+    """The QP solved without a QP backend: the fallback step.
+
+    The slack is eliminated (x_s = (b - A_t x_t)/q for thruster columns A_t and slack columns diag(q)),
+    which leaves min 1/2 x_t'(I + A_t' D A_t) x_t + (f_t - A_t' D b)' x_t, D = diag(1/q^2), over the box
+    bounds of x_t: a damped least-squares problem (the damping is the thrusters' own weight) with bounds,
+    solved by a primal active-set method, which for n = 2m box-bounded variables ends in a few passes.
+    """
+    n_t = 2 * m
+    a_t = p.a_eq[:, :n_t]
+    q = np.diag(p.a_eq[:, n_t:])
+    d = 1.0 / (q * q)
+    hess = np.eye(n_t) + a_t.T @ (d[:, None] * a_t)
+    c = p.f[:n_t] - a_t.T @ (d * p.b_eq)
+    x_t = _box_qp(hess, c, p.lb[:n_t], p.ub[:n_t])
+    x_s = (p.b_eq - a_t @ x_t) / q
+    x = np.concatenate([x_t, x_s])
+    return np.where(np.isfinite(x), x, 0.0)
+
+
+def _box_qp(hess: Array, c: Array, lb: Array, ub: Array) -> Array:
+    """min 1/2 x'Hx + c'x over lb <= x <= ub (H positive definite, 0 inside the box), primal active set."""
+    n = c.size
+    x = np.clip(np.zeros(n), lb, ub)
+    at_lo, at_hi = x <= lb, x >= ub
+    for _ in range(4 * n + 4):
+        free = ~(at_lo | at_hi)
+        target = x.copy()
+        if free.any():
+            rhs = -(c[free] + hess[np.ix_(free, ~free)] @ x[~free])
+            target[free] = np.linalg.solve(hess[np.ix_(free, free)], rhs)
+        step = target - x
+        # Longest step toward the free minimiser that stays in the box; the first bound met joins the set.
+        t, block = 1.0, -1
+        for i in np.flatnonzero(free).tolist():
+            if step[i] < 0.0 and x[i] + step[i] < lb[i]:
+                ti = (lb[i] - x[i]) / step[i]
+            elif step[i] > 0.0 and x[i] + step[i] > ub[i]:
+                ti = (ub[i] - x[i]) / step[i]
+            else:
+                continue
+            if ti < t:
+                t, block = ti, i
+        x = np.clip(x + t * step, lb, ub)
+        if block >= 0:
+            at_lo[block], at_hi[block] = step[block] < 0.0, step[block] > 0.0
+            continue
+        # At the minimiser over the free set: release the bound whose multiplier has the wrong sign.
+        g = hess @ x + c
+        wrong = np.where(at_lo, -g, 0.0) + np.where(at_hi, g, 0.0)
+        j = int(np.argmax(wrong))
+        if wrong[j] <= 1e-12 * (1.0 + float(np.abs(g).max())):
+            break
+        at_lo[j] = at_hi[j] = False
+    return x

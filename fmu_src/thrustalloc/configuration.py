@@ -1,0 +1,258 @@
+"""The global configuration search: out of poor local minima, amortised over samples.
+
+One QP per sample is a local method: from some starts it settles in a local minimum of criterion (3)
+that is markedly worse than the best (the paper's own sweep: from 2 of 6 starts singularity avoidance
+gives no benefit at all). A real vessel cannot be left there. Decision:
+
+- When the command (or the set of healthy thrusters) is new, the allocator starts a search of the
+  *static* problem (3) without the azimuth-rate term: a multistart of local solves, each the same SQP
+  step as the per-sample one, without rate limits (a trust region of TRUST_REGION per iteration
+  instead) and with the azimuth term anchored at the iterate (a proximal-point method: each iteration
+  decreases the static criterion). Starts: the current configuration (where the allocator is heading),
+  every azimuth along the commanded force, and quasi-random configurations (a Halton sequence over the
+  sectors, continued from search to search, so repeated searches look elsewhere).
+- The search runs ITERATIONS_PER_SAMPLE local iterations per sample (bounded time per sample, its cost
+  measured separately in the benchmark) and is deterministic: its whole state is part of the allocator
+  state, so a saved and restored allocator continues bit for bit.
+- If the best configuration found is more than MIGRATE_GAIN better than the local minimum reached from
+  the current configuration, it becomes the target: the azimuths that must move turn toward it at their
+  rate limit (the shorter way round for full-circle azimuths; sectors are intervals, so the straight
+  path stays inside), while the per-sample QP allocates thrust and the other azimuths to track the
+  command (Status.MIGRATING). On arrival the per-sample SQP takes over, inside the target's basin. A
+  material change of the command or of the faults cancels the migration and starts a new search.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from numpy.typing import NDArray
+
+from .qp import QPBackend
+from .sqp import SampleBounds, SqpStep
+from .vessel import Vessel, Weights
+
+Array = NDArray[np.float64]
+
+TRUST_REGION = math.radians(20.0)  # largest azimuth change per local iteration of the search
+LOCAL_ITERATIONS = 30  # per start
+RANDOM_STARTS = 6  # quasi-random starts per round, beside the current configuration (and the force direction)
+ROUNDS = 8  # rounds per command: then the search rests until the command or the faults change
+ITERATIONS_PER_SAMPLE = 4
+MIGRATE_GAIN = 0.005  # a target must be this much better (relative) than the current local minimum
+COMMAND_CHANGE = 0.02  # relative change of the command that makes it new (see `changed`)
+ARRIVED = 1e-9  # rad: a migrating azimuth this close to its target has arrived
+PROXIMAL = 1e-2  # the static solve's azimuth weight, relative to Omega
+
+_PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97, 101,
+           103, 107, 109, 113, 127, 131, 137, 139, 149, 151, 157, 163, 167, 173, 179, 181, 191, 193, 197, 199)
+
+
+def halton(index: int, base: int) -> float:
+    """The index-th element of the van der Corput sequence in the given base, in [0, 1)."""
+    f, r = 1.0, 0.0
+    while index > 0:
+        f /= base
+        r += f * (index % base)
+        index //= base
+    return r
+
+
+@dataclass(slots=True)
+class SearchState:
+    """Everything the search carries from sample to sample (serialised with the allocator state)."""
+
+    tau: list[float] | None = None  # the command of the current (or last completed) search
+    healthy: tuple[bool, ...] | None = None
+    start: int = -1  # index of the start being solved; -1: no search in progress
+    iteration: int = 0
+    z: list[float] = field(default_factory=list)  # the current start's iterate
+    lam: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    local_j: float = math.inf  # static criterion reached from the current configuration (start 0)
+    best_j: float = math.inf
+    best_z: list[float] = field(default_factory=list)
+    searches: int = 0  # completed rounds, ever: where the quasi-random sequence continues
+    rounds: int = 0  # rounds completed for the current command
+    target: list[float] | None = None  # azimuths the allocator is migrating to
+
+    def to_list(self, m: int) -> list[float]:
+        nan = math.nan
+        flat = [float(self.start), float(self.iteration), float(self.searches), float(self.rounds), self.local_j,
+                self.best_j]
+        flat += list(self.tau) if self.tau is not None else [nan] * 3
+        flat += [float(h) for h in self.healthy] if self.healthy is not None else [nan] * m
+        flat += list(self.z) if self.z else [nan] * (2 * m)
+        flat += list(self.lam)
+        flat += list(self.best_z) if self.best_z else [nan] * (2 * m)
+        flat += list(self.target) if self.target is not None else [nan] * m
+        return flat
+
+    @classmethod
+    def from_list(cls, flat: list[float], m: int) -> SearchState:
+        if len(flat) != cls.size(m):
+            raise ValueError(f"search state has {len(flat)} values, expected {cls.size(m)}")
+        it = iter(flat)
+
+        def take(n: int) -> list[float]:
+            return [next(it) for _ in range(n)]
+
+        start, iteration, searches, rounds, local_j, best_j = take(6)
+        tau, healthy, z, lam, best_z, target = take(3), take(m), take(2 * m), take(3), take(2 * m), take(m)
+        return cls(
+            tau=None if math.isnan(tau[0]) else tau,
+            healthy=None if math.isnan(healthy[0]) else tuple(h != 0.0 for h in healthy),
+            start=int(start), iteration=int(iteration), z=[] if math.isnan(z[0]) else z, lam=lam,
+            local_j=local_j, best_j=best_j, best_z=[] if math.isnan(best_z[0]) else best_z,
+            searches=int(searches), rounds=int(rounds), target=None if math.isnan(target[0]) else target,
+        )
+
+    @staticmethod
+    def size(m: int) -> int:
+        return 6 + 3 + m + 2 * m + 3 + 2 * m + m
+
+
+class ConfigurationSearch:
+    """The multistart of the static problem, advanced a few local iterations per sample (module docstring)."""
+
+    def __init__(self, vessel: Vessel, weights: Weights, backend: QPBackend, full_circle: list[bool]) -> None:
+        self.vessel = vessel
+        self._m = vessel.m
+        self._step = SqpStep(vessel, self._static_weights(weights), backend)  # its own: caches and warm starts apart
+        self._full_circle = full_circle
+        self._azimuth = (vessel.alpha_min < vessel.alpha_max).tolist()
+        self._a_min = [-math.inf if f else a for f, a in zip(full_circle, vessel.alpha_min.tolist(), strict=True)]
+        self._a_max = [math.inf if f else a for f, a in zip(full_circle, vessel.alpha_max.tolist(), strict=True)]
+        self._u_min, self._u_max = vessel.u_min.tolist(), vessel.u_max.tolist()
+        self._tau_scale = (0.02 * vessel.tau_bound).tolist()
+        self.any_azimuth = any(self._azimuth)
+
+    def set_weights(self, weights: Weights) -> None:
+        self._step.set_weights(self._static_weights(weights))
+
+    @staticmethod
+    def _static_weights(weights: Weights) -> Weights:
+        """The azimuth term is only the proximal anchor of the static solve: weak, so that it converges in
+        a few iterations (the line search and the trust region keep each one safe)."""
+        return replace(weights, omega=tuple(PROXIMAL * o for o in weights.omega))
+
+    # --- when to search --------------------------------------------------------------------------------
+    def changed(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None) -> bool:
+        """Is this command (or fault set) new relative to the one searched for?"""
+        if s.tau is None or s.healthy != healthy:
+            return True
+        for t, ts, sc in zip(tau, s.tau, self._tau_scale, strict=False):
+            if abs(t - ts) > COMMAND_CHANGE * max(abs(ts), sc):
+                return True
+        return False
+
+    def begin(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None, z_now: list[float],
+              lam: list[float]) -> None:
+        s.tau, s.healthy, s.target, s.rounds = list(tau), healthy, None, 0
+        self._round(s, z_now, lam)
+
+    def _round(self, s: SearchState, z_now: list[float], lam: list[float]) -> None:
+        s.local_j, s.best_j, s.best_z = math.inf, math.inf, []
+        self._start(s, 0, z_now, lam)
+
+    # --- the search itself -----------------------------------------------------------------------------
+    def advance(self, s: SearchState, z_now: list[float], iterations: int = ITERATIONS_PER_SAMPLE) -> None:
+        """Run up to `iterations` local iterations of the search in progress; on its end, set s.target if a
+        markedly better configuration was found."""
+        assert s.tau is not None
+        for _ in range(iterations):
+            if s.start < 0:
+                if s.target is not None or s.rounds >= ROUNDS:
+                    return  # migrating, or resting until the command changes
+                self._round(s, z_now, [0.0, 0.0, 0.0])
+            moved = self._iterate(s)
+            s.iteration += 1
+            if moved and s.iteration < LOCAL_ITERATIONS:
+                continue
+            self._finish_start(s, z_now)
+
+    def _iterate(self, s: SearchState) -> bool:
+        """One proximal SQP iteration of the static problem at s.z; False once it no longer moves."""
+        m, step = self._m, self._step
+        assert s.tau is not None
+        z = s.z
+        lo = [u if h else 0.0 for u, h in zip(self._u_min, self._healthy(s), strict=False)]
+        hi = [u if h else 0.0 for u, h in zip(self._u_max, self._healthy(s), strict=False)]
+        for i, a in enumerate(z[m:]):
+            if self._healthy(s)[i]:
+                lo.append(max(self._a_min[i], a - TRUST_REGION))
+                hi.append(min(self._a_max[i], a + TRUST_REGION))
+            else:
+                lo.append(a)
+                hi.append(a)
+        bounds = SampleBounds(lo, hi, False, s.healthy)
+        z = [min(max(zi, lo_i), hi_i) for zi, lo_i, hi_i in zip(z, lo, hi, strict=False)]
+        lin = step.layout.linearise(z[m:], s.healthy)
+        z, bounds, moved_idle = step.reposition_idle(lin, z, bounds, s.lam, self._full_circle)
+        if moved_idle:
+            lin = step.layout.linearise(z[m:], s.healthy)
+        res = step(s.tau, lin, z, z[m:], bounds, s.lam)
+        moved = max(abs(a - b) for a, b in zip(res.z, s.z, strict=False))
+        s.z, s.lam = res.z, res.lam
+        scale = max(max(abs(u) for u in self._u_max), 1.0)
+        return moved > 1e-9 * scale and res.path != "held"
+
+    def _finish_start(self, s: SearchState, z_now: list[float]) -> None:
+        assert s.tau is not None
+        m, step = self._m, self._step
+        lin = step.layout.linearise(s.z[m:], s.healthy)
+        j = step.merit(s.tau, lin, s.z[:m], lin.alpha)
+        if s.start == 0:
+            s.local_j = j
+        if j < s.best_j:
+            s.best_j, s.best_z = j, list(s.z)
+        nxt = s.start + 1
+        if nxt == 1 and s.rounds > 0:
+            nxt = 2  # the force direction once per command
+        if nxt < 2 + RANDOM_STARTS:
+            self._start(s, nxt, z_now, [0.0, 0.0, 0.0])
+            return
+        # The round is complete.
+        s.start, s.searches, s.rounds = -1, s.searches + 1, s.rounds + 1
+        if s.best_j < (1.0 - MIGRATE_GAIN) * s.local_j:
+            s.target = s.best_z[m:]
+
+    def _start(self, s: SearchState, index: int, z_now: list[float], lam: list[float]) -> None:
+        """Set up start `index`: 0 the current configuration, 1 the commanded force's direction, then Halton."""
+        m = self._m
+        assert s.tau is not None
+        alpha = list(z_now[m:])
+        if index == 1:
+            heading = math.atan2(s.tau[1], s.tau[0]) if (s.tau[0] or s.tau[1]) else 0.0
+            alpha = [self._into_range(i, heading, a) for i, a in enumerate(alpha)]
+        elif index >= 2:
+            n = s.searches * RANDOM_STARTS + (index - 2) + 1
+            for i in range(m):
+                if self._azimuth[i]:
+                    h = halton(n, _PRIMES[i % len(_PRIMES)])
+                    lo = -math.pi if self._full_circle[i] else self._a_min[i]
+                    hi = math.pi if self._full_circle[i] else self._a_max[i]
+                    alpha[i] = lo + h * (hi - lo)
+        healthy = self._healthy(s)
+        for i in range(m):
+            if not healthy[i]:
+                alpha[i] = z_now[m + i]  # a faulted azimuth is held where it is
+        s.start, s.iteration = index, 0
+        s.z = list(z_now[:m]) + alpha
+        s.lam = list(lam)
+
+    def _into_range(self, i: int, angle: float, current: float) -> float:
+        if not self._azimuth[i]:
+            return current
+        if self._full_circle[i]:
+            return angle
+        lo, hi = self._a_min[i], self._a_max[i]
+        for k in (0, -1, 1):
+            a = angle + 2.0 * math.pi * k
+            if lo <= a <= hi:
+                return a
+        return min(max(angle, lo), hi)
+
+    def _healthy(self, s: SearchState) -> tuple[bool, ...]:
+        return s.healthy if s.healthy is not None else (True,) * self._m
