@@ -662,7 +662,7 @@ def test_steady_state_is_a_kkt_point_of_the_nonlinear_problem(command: list[floa
     derivative of J vanishes, or points out of the bound the variable sits on."""
     v = PAPER
     tau = np.array(command)
-    rs = run(Allocator(v), tau, 1200)
+    rs = run(Allocator(v, global_search=False), tau, 1200)  # the local method's fixed point
     r = rs[-1]
     assert np.abs(r.alpha - rs[-2].alpha).max() < 1e-12  # settled
     gu, ga = _criterion_gradients(v, tau, r.u, r.alpha)
@@ -845,11 +845,12 @@ def test_backends_agree_on_steady_command(command: list[float]) -> None:
 @pytest.mark.parametrize("backend", ["daqp", "osqp"])
 def test_backend_solves_every_sample_of_attainable_command(backend: str) -> None:
     """Every sample is solved as a QP (OSQP may fail on the singular start, where the alternate backend
-    solves it): never the least-squares fallback, never a held output, and the command is met."""
+    solves it): never the least-squares fallback, no held output before the command is met, and it is."""
     alloc = Allocator(PAPER, backend=backend)
     rs = run(alloc, STEADY["surge, sway, yaw"], 200)
     paths = {r.path for r in rs}
-    assert paths <= {"qp", "qp_inexact", "alternate"}, paths
+    assert paths <= {"qp", "qp_inexact", "alternate", "held"}, paths
+    assert all(r.path != "held" for r in rs if r.status & Status.SATURATED)
     assert sum(r.path == "alternate" for r in rs) <= 2
     assert np.linalg.norm(rs[-1].slack) < 1e-3 * np.linalg.norm(STEADY["surge, sway, yaw"])
 

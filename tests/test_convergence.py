@@ -314,6 +314,11 @@ def attainable(v: Vessel, rng: np.random.Generator, healthy: NDArray[np.bool_] |
     return b_matrix(v, rng.uniform(lo, hi)) @ u
 
 
+# Settled: less than 1e-5 rad (0.0006 deg) or 1e-5 of the largest thrust per sample. A lightly loaded
+# azimuth creeps the last hundredths of a degree to its optimum at Omega's pace (optimality.ALPHA_STILL).
+STILL = 1e-5
+
+
 def samples_to_turn(v: Vessel, degrees: float) -> int:
     rate = v.rate_max[v.rate_max > 0]
     return int(math.radians(degrees) / (rate.min() * v.sample_time)) + 1 if rate.size else 1
@@ -359,9 +364,9 @@ def test_random_vessels_settle_without_cycles_within_limits(v: Vessel, seed: int
             check_sample(v, prev, tau, faults, v.sample_time, r)
             prev = alloc.get_state()
             rs.append(r)
-            if len(rs) > 60 and settled(rs, 50, 1e-7):
+            if len(rs) > 60 and settled(rs, 50, STILL):
                 break
-        assert settled(rs, 50, 1e-7), "still moving after the rate-limited time"
+        assert settled(rs, 50, STILL), "still moving after the rate-limited time"
         assert not any(r.path == "held" for r in rs[-10:] if not settled(rs[-20:], 10, 1e-12))
 
 

@@ -17,11 +17,12 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import minimize
 
-from .allocator import Allocator, Status
+from .allocator import Allocator
 from .baselines import NonlinearProgram, PseudoInverse, criterion, ring_vessel
+from .configuration import search_samples
 from .qp import BACKENDS, QPBackend, QPProblem, QPSolution, kkt_residuals
 from .scenario import load_scenario
-from .vessel import Vessel, load_vessel
+from .vessel import MODELS_DIR, Vessel, load_vessel
 
 Array = NDArray[np.float64]
 
@@ -73,12 +74,13 @@ class _Recording:
 
 
 def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int = 20) -> dict[str, Any]:
-    alloc = Allocator(vessel, backend=backend)
+    """The per-sample step alone (the global search off: its cost is measured by bench_search)."""
+    alloc = Allocator(vessel, backend=backend, global_search=False)
     plain, recorder = alloc.backend, _Recording(alloc.backend)
     times: list[float] = []
     kkt = 0.0  # largest KKT residual (relative) of the raw solution, on samples the solver reported solved
     rate_violation_deg = 0.0  # how far the raw solver output leaves the rate bound (before recovery)
-    fallbacks = 0  # samples where the solver failed and the allocator held its previous command
+    fallbacks = 0  # samples where the QP backends failed and the least-squares fallback ran
     m = vessel.m
     for k, tk in enumerate(tau):
         recorder.record = k % accuracy_every == 0 and k > 0
@@ -89,7 +91,7 @@ def bench_backend(vessel: Vessel, backend: str, tau: Array, accuracy_every: int 
         t0 = time.perf_counter()
         r = alloc.step(tk)
         times.append(time.perf_counter() - t0)
-        fallbacks += bool(r.status & Status.SOLVER_FALLBACK)
+        fallbacks += r.path == "fallback"  # both backends failed: the least-squares step
         if recorder.record and recorder.last is not None and recorder.last[1].ok:
             p, sol = recorder.last
             res = kkt_residuals(p, sol.x)
@@ -151,6 +153,32 @@ def bench_baselines(vessel: Vessel, tau: Array, n_nlp: int) -> dict[str, Any]:
     }
 
 
+def _timed(alloc: Allocator, tau: Array) -> list[float]:
+    times = []
+    for tk in tau:
+        t0 = time.perf_counter()
+        alloc.step(tk)
+        times.append(time.perf_counter() - t0)
+    return times
+
+
+def bench_search(vessel: Vessel, tau: Array) -> dict[str, Any]:
+    """The per-sample step without and with the global configuration search on the same commands, in the
+    same run: the search's amortised cost per sample, and the time one whole search takes for a command."""
+    plain = np.asarray(_timed(Allocator(vessel, global_search=False), tau)[len(tau) // 10 :])
+    searched = np.asarray(_timed(Allocator(vessel), tau)[len(tau) // 10 :])
+    # One command held: every round of the search runs, then it rests.
+    hold = np.repeat(tau[len(tau) // 2][None, :], search_samples() + 50, axis=0)
+    one = float(np.sum(_timed(Allocator(vessel), hold)) - np.sum(_timed(Allocator(vessel, global_search=False), hold)))
+    return {
+        "step_median_us": float(np.median(plain)) * 1e6, "step_p99_us": float(np.percentile(plain, 99)) * 1e6,
+        "with_search_median_us": float(np.median(searched)) * 1e6,
+        "with_search_p99_us": float(np.percentile(searched, 99)) * 1e6,
+        "search_amortised_us": float(searched.mean() - plain.mean()) * 1e6,
+        "one_search_ms": one * 1e3,
+    }
+
+
 def run(ms: list[int], n: int, n_nlp: int, with_fmu: bool) -> dict[str, Any]:
     base = load_vessel()
     out: dict[str, Any] = {
@@ -162,6 +190,10 @@ def run(ms: list[int], n: int, n_nlp: int, with_fmu: bool) -> dict[str, Any]:
         tau = commands(vessel, n)
         out["allocation"][m] = {b: bench_backend(vessel, b, tau) for b in BACKENDS}
         out["baselines"][m] = bench_baselines(vessel, tau, n_nlp)
+    out["vessels"] = {}
+    for path in sorted((MODELS_DIR / "vessels").glob("*.toml")):
+        vessel = load_vessel(path)
+        out["vessels"][vessel.name] = {"m": vessel.m, **bench_search(vessel, commands(vessel, n))}
     if with_fmu:
         from .harness import bench_fmu_overhead
 
@@ -176,7 +208,7 @@ def table(res: dict[str, Any]) -> str:
         "azimuth-rate bound.",
         "",
         "| m | backend | median [us] | p99 [us] | KKT residual | raw rate-bound violation [deg] "
-        "| solver failures (held) |",
+        "| least-squares fallbacks |",
         "|---|---|---|---|---|---|---|",
     ]
     for m, per in res["allocation"].items():
@@ -199,6 +231,20 @@ def table(res: dict[str, Any]) -> str:
             f"{r['nlp_slsqp']['median_us']:.0f} | {r['nlp_slsqp']['time_ratio_vs_sqp']:.0f}x | "
             f"{r['pseudo_inverse']['median_us']:.1f} | "
             f"{r['pseudo_inverse']['samples_violating_limits_percent']:.0f} % |"
+        )
+    lines += [
+        "",
+        "Per library vessel (default backend, same commands without and with the global search):",
+        "",
+        "| vessel | m | step median [us] | step p99 [us] | with search median [us] | with search p99 [us] "
+        "| search amortised [us/sample] | one whole search [ms] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, r in res.get("vessels", {}).items():
+        lines.append(
+            f"| {name} | {r['m']} | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f} | "
+            f"{r['with_search_median_us']:.1f} | {r['with_search_p99_us']:.1f} | {r['search_amortised_us']:.1f} | "
+            f"{r['one_search_ms']:.1f} |"
         )
     ms = list(res["allocation"])
     if len(ms) > 1:

@@ -6,17 +6,18 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
 
 - When the command (or the set of healthy thrusters) is new, the allocator starts a search of the
   *static* problem (3) without the azimuth-rate term: a multistart of local solves, each the same SQP
-  step as the per-sample one, without rate limits (a trust region of TRUST_REGION per iteration
-  instead) and with the azimuth term anchored at the iterate (a proximal-point method: each iteration
+  step as the per-sample one, without rate limits (an adaptive trust region of up to TRUST_REGION per
+  iteration instead) and with the azimuth term anchored at the iterate (a proximal-point method: each iteration
   decreases the static criterion). Starts: the current configuration (where the allocator is heading),
-  every azimuth along the commanded force, and quasi-random configurations (a Halton sequence over the
+  the extended pseudo-inverse (each azimuth a free 2-D force, least-norm forces giving the command), and
+  quasi-random configurations (a Halton sequence over the
   sectors, continued from search to search, so repeated searches look elsewhere).
 - The search runs ITERATIONS_PER_SAMPLE local iterations per sample (bounded time per sample, its cost
   measured separately in the benchmark) and is deterministic: its whole state is part of the allocator
   state, so a saved and restored allocator continues bit for bit.
 - If the best configuration found is more than MIGRATE_GAIN better than the local minimum reached from
-  the current configuration, it becomes the target: the azimuths that must move turn toward it at their
-  rate limit (the shorter way round for full-circle azimuths; sectors are intervals, so the straight
+  the current configuration (or than where the allocator is now), it becomes the target: the azimuths
+  that must move turn toward it at their rate limit (the shorter way round for full-circle azimuths; sectors are intervals, so the straight
   path stays inside), while the per-sample QP allocates thrust and the other azimuths to track the
   command (Status.MIGRATING). On arrival the per-sample SQP takes over, inside the target's basin. A
   material change of the command or of the faults cancels the migration and starts a new search.
@@ -37,6 +38,7 @@ from .vessel import Vessel, Weights
 Array = NDArray[np.float64]
 
 TRUST_REGION = math.radians(20.0)  # largest azimuth change per local iteration of the search
+MIN_TRUST_REGION = math.radians(0.5)
 LOCAL_ITERATIONS = 30  # per start
 RANDOM_STARTS = 6  # quasi-random starts per round, beside the current configuration (and the force direction)
 ROUNDS = 8  # rounds per command: then the search rests until the command or the faults change
@@ -48,6 +50,11 @@ PROXIMAL = 1e-2  # the static solve's azimuth weight, relative to Omega
 
 _PRIMES = (2, 3, 5, 7, 11, 13, 17, 19, 23, 29, 31, 37, 41, 43, 47, 53, 59, 61, 67, 71, 73, 79, 83, 89, 97, 101,
            103, 107, 109, 113, 127, 131, 137, 139, 149, 151, 157, 163, 167, 173, 179, 181, 191, 193, 197, 199)
+
+
+def search_samples() -> int:
+    """The most samples the search can take for one command (every round, every start at its limit)."""
+    return math.ceil(ROUNDS * (2 + RANDOM_STARTS) * LOCAL_ITERATIONS / ITERATIONS_PER_SAMPLE)
 
 
 def halton(index: int, base: int) -> float:
@@ -70,6 +77,7 @@ class SearchState:
     iteration: int = 0
     z: list[float] = field(default_factory=list)  # the current start's iterate
     lam: list[float] = field(default_factory=lambda: [0.0, 0.0, 0.0])
+    radius: float = TRUST_REGION  # the current start's trust region on the azimuths
     local_j: float = math.inf  # static criterion reached from the current configuration (start 0)
     best_j: float = math.inf
     best_z: list[float] = field(default_factory=list)
@@ -80,7 +88,7 @@ class SearchState:
     def to_list(self, m: int) -> list[float]:
         nan = math.nan
         flat = [float(self.start), float(self.iteration), float(self.searches), float(self.rounds), self.local_j,
-                self.best_j]
+                self.best_j, self.radius]
         flat += list(self.tau) if self.tau is not None else [nan] * 3
         flat += [float(h) for h in self.healthy] if self.healthy is not None else [nan] * m
         flat += list(self.z) if self.z else [nan] * (2 * m)
@@ -98,19 +106,19 @@ class SearchState:
         def take(n: int) -> list[float]:
             return [next(it) for _ in range(n)]
 
-        start, iteration, searches, rounds, local_j, best_j = take(6)
+        start, iteration, searches, rounds, local_j, best_j, radius = take(7)
         tau, healthy, z, lam, best_z, target = take(3), take(m), take(2 * m), take(3), take(2 * m), take(m)
         return cls(
             tau=None if math.isnan(tau[0]) else tau,
             healthy=None if math.isnan(healthy[0]) else tuple(h != 0.0 for h in healthy),
             start=int(start), iteration=int(iteration), z=[] if math.isnan(z[0]) else z, lam=lam,
-            local_j=local_j, best_j=best_j, best_z=[] if math.isnan(best_z[0]) else best_z,
+            radius=radius, local_j=local_j, best_j=best_j, best_z=[] if math.isnan(best_z[0]) else best_z,
             searches=int(searches), rounds=int(rounds), target=None if math.isnan(target[0]) else target,
         )
 
     @staticmethod
     def size(m: int) -> int:
-        return 6 + 3 + m + 2 * m + 3 + 2 * m + m
+        return 7 + 3 + m + 2 * m + 3 + 2 * m + m
 
 
 class ConfigurationSearch:
@@ -181,8 +189,8 @@ class ConfigurationSearch:
         hi = [u if h else 0.0 for u, h in zip(self._u_max, self._healthy(s), strict=False)]
         for i, a in enumerate(z[m:]):
             if self._healthy(s)[i]:
-                lo.append(max(self._a_min[i], a - TRUST_REGION))
-                hi.append(min(self._a_max[i], a + TRUST_REGION))
+                lo.append(max(self._a_min[i], a - s.radius))
+                hi.append(min(self._a_max[i], a + s.radius))
             else:
                 lo.append(a)
                 hi.append(a)
@@ -195,6 +203,15 @@ class ConfigurationSearch:
         res = step(s.tau, lin, z, z[m:], bounds, s.lam)
         moved = max(abs(a - b) for a, b in zip(res.z, s.z, strict=False))
         s.z, s.lam = res.z, res.lam
+        # A trust region: the linearisation (9) is good for small turns only. A full step widens it, a
+        # cut step narrows it to what was accepted (the line search alone would crawl at t = 1/64).
+        if res.t >= 1.0:
+            s.radius = min(2.0 * s.radius, TRUST_REGION)
+        elif res.path == "held" and s.radius > MIN_TRUST_REGION:
+            s.radius = max(MIN_TRUST_REGION, 0.125 * s.radius)
+            return True  # no step at this radius: try a smaller one before calling it a minimum
+        else:
+            s.radius = max(MIN_TRUST_REGION, s.radius * max(res.t, 0.125))
         scale = max(max(abs(u) for u in self._u_max), 1.0)
         return moved > 1e-9 * scale and res.path != "held"
 
@@ -213,9 +230,12 @@ class ConfigurationSearch:
         if nxt < 2 + RANDOM_STARTS:
             self._start(s, nxt, z_now, [0.0, 0.0, 0.0])
             return
-        # The round is complete.
+        # The round is complete. Where the allocator is now counts too: should it be held short of the
+        # local minimum the search reached from its configuration, it is taken there as well.
         s.start, s.searches, s.rounds = -1, s.searches + 1, s.rounds + 1
-        if s.best_j < (1.0 - MIGRATE_GAIN) * s.local_j:
+        lin_now = step.layout.linearise(z_now[m:], s.healthy)
+        j_now = step.merit(s.tau, lin_now, z_now[:m], lin_now.alpha)
+        if s.best_j < (1.0 - MIGRATE_GAIN) * max(s.local_j, j_now):
             s.target = s.best_z[m:]
 
     def _start(self, s: SearchState, index: int, z_now: list[float], lam: list[float]) -> None:
@@ -223,9 +243,9 @@ class ConfigurationSearch:
         m = self._m
         assert s.tau is not None
         alpha = list(z_now[m:])
+        u = list(z_now[:m])
         if index == 1:
-            heading = math.atan2(s.tau[1], s.tau[0]) if (s.tau[0] or s.tau[1]) else 0.0
-            alpha = [self._into_range(i, heading, a) for i, a in enumerate(alpha)]
+            u, alpha = self._pseudo_inverse_start(s.tau, self._healthy(s), alpha)
         elif index >= 2:
             n = s.searches * RANDOM_STARTS + (index - 2) + 1
             for i in range(m):
@@ -238,9 +258,48 @@ class ConfigurationSearch:
         for i in range(m):
             if not healthy[i]:
                 alpha[i] = z_now[m + i]  # a faulted azimuth is held where it is
-        s.start, s.iteration = index, 0
-        s.z = list(z_now[:m]) + alpha
+        s.start, s.iteration, s.radius = index, 0, TRUST_REGION
+        s.z = u + alpha
         s.lam = list(lam)
+
+    def _pseudo_inverse_start(
+        self, tau: list[float], healthy: tuple[bool, ...], alpha: list[float]
+    ) -> tuple[list[float], list[float]]:
+        """Each healthy azimuth as a free 2-D force at its position, the least-norm forces that give tau
+        (the extended pseudo-inverse), turned into an azimuth (brought into its range) and a thrust."""
+        v, m = self.vessel, self._m
+        cols, owner = [], []
+        for i in range(m):
+            if not healthy[i]:
+                continue
+            x, y = float(v.x[i]), float(v.y[i])
+            if self._azimuth[i]:
+                cols += [(1.0, 0.0, -y), (0.0, 1.0, x)]
+                owner += [i, i]
+            else:
+                a = alpha[i]
+                cols.append((math.cos(a), math.sin(a), x * math.sin(a) - y * math.cos(a)))
+                owner.append(i)
+        u = [0.0] * m
+        if not cols:
+            return u, alpha
+        g = np.array(cols).T
+        f = g.T @ np.linalg.lstsq(g @ g.T + 1e-9 * np.trace(g @ g.T) * np.eye(3), np.array(tau), rcond=None)[0]
+        alpha = list(alpha)
+        k = 0
+        while k < len(owner):
+            i = owner[k]
+            if self._azimuth[i]:
+                fx, fy = float(f[k]), float(f[k + 1])
+                a = self._into_range(i, math.atan2(fy, fx), alpha[i])
+                thrust = fx * math.cos(a) + fy * math.sin(a)
+                k += 2
+            else:
+                a, thrust = alpha[i], float(f[k])
+                k += 1
+            alpha[i] = a
+            u[i] = min(max(thrust, self._u_min[i]), self._u_max[i])
+        return u, alpha
 
     def _into_range(self, i: int, angle: float, current: float) -> float:
         if not self._azimuth[i]:

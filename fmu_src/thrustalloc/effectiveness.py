@@ -88,6 +88,7 @@ class Linearisation:
     det_grad: list[float]
     trace: float  # det <= (trace/3)^3 gives det its natural scale
     healthy: tuple[bool, ...] | None = None  # thrusters in B B^T (None: all)
+    det_curv: list[float] | None = None  # diagonal of the Hessian of det (None: not computed)
 
 
 class Layout:
@@ -130,6 +131,19 @@ class Layout:
                    + b2 * (c02 * d0 + c12 * d1 + c22 * d2))
             for (b0, b1, b2), (d0, d1, d2) in zip(b, db, strict=False)
         ]
+        # d2 det/d alpha_i^2 = 2 (b_i'' adj b_i' - b_i' adj b_i) - 2 c' M c with c = db_i x b_i (tr(adj M M'')
+        # plus twice the second-order term of det in M' = db b' + b db', whose adjugate is -c c').
+        curv = []
+        for (b0, b1, b2), (d0, d1, d2) in zip(b, db, strict=False):
+            ada = (d0 * (c00 * d0 + c01 * d1 + c02 * d2) + d1 * (c01 * d0 + c11 * d1 + c12 * d2)
+                   + d2 * (c02 * d0 + c12 * d1 + c22 * d2))
+            bab = (b0 * (c00 * b0 + c01 * b1 + c02 * b2) + b1 * (c01 * b0 + c11 * b1 + c12 * b2)
+                   + b2 * (c02 * b0 + c12 * b1 + c22 * b2))
+            x0, x1, x2 = d1 * b2 - d2 * b1, d2 * b0 - d0 * b2, d0 * b1 - d1 * b0
+            cmc = (x0 * (m00 * x0 + m01 * x1 + m02 * x2) + x1 * (m01 * x0 + m11 * x1 + m12 * x2)
+                   + x2 * (m02 * x0 + m12 * x1 + m22 * x2))
+            curv.append(2.0 * (ada - bab) - 2.0 * cmc)
         if healthy is not None:
             grad = [g if h else 0.0 for g, h in zip(grad, healthy, strict=False)]
-        return Linearisation(list(alpha), b, db, det, grad, m00 + m11 + m22, healthy)
+            curv = [c if h else 0.0 for c, h in zip(curv, healthy, strict=False)]
+        return Linearisation(list(alpha), b, db, det, grad, m00 + m11 + m22, healthy, curv)

@@ -158,8 +158,10 @@ _FLAG_TEXT = {
     Status.SATURATED: "commanded tau not attainable: the slack output carries the shortfall",
     Status.INPUT_CLAMPED: "commanded tau beyond what the thrusters can ever produce: clamped",
     Status.INPUT_REJECTED: "commanded tau not finite: holding the last accepted command",
-    Status.SOLVER_FALLBACK: "QP solver failed: azimuths held, thrust kept within limits",
+    Status.SOLVER_FALLBACK: "QP backend failed: the alternate backend or a least-squares step was used, within limits",
     Status.ALL_FAULTED: "all thrusters faulted: zero thrust",
+    Status.SOLVER_INEXACT: "QP solved inexactly: its solution was used, clipped to the limits",
+    Status.MIGRATING: "azimuths turning to a better configuration found by the global search",
 }
 # Informational flags are logged as OK, the others as warnings.
 _WARNING_FLAGS = Status.INPUT_CLAMPED | Status.INPUT_REJECTED | Status.SOLVER_FALLBACK | Status.ALL_FAULTED

@@ -39,6 +39,7 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.optimize import minimize
 
 from .allocator import Allocator, Status
+from .configuration import search_samples
 from .vessel import MODELS_DIR, Vessel, load_vessel
 
 Array = NDArray[np.float64]
@@ -55,8 +56,11 @@ POLISH = 3  # best distinct multistart ends re-solved from scratch (a fresh BFGS
 SLSQP_OPTIONS = {"ftol": 1e-12, "maxiter": 500}
 # Convergence of the allocator run: nothing moved by more than these over SETTLE_WINDOW samples.
 SETTLE_WINDOW = 50
-ALPHA_STILL = 1e-7  # rad per sample
-U_STILL = 1e-6  # fraction of the thrust range per sample
+# Still: below 1e-5 rad (0.0006 deg) per sample, far under any azimuth encoder's resolution, and 1e-5 of
+# the thrust range. (A lightly loaded azimuth creeps to its optimum for minutes at Omega's pace: each turn
+# costs Omega dalpha^2 against a gain that vanishes with its thrust. That tail is the criterion's own.)
+ALPHA_STILL = 1e-5  # rad per sample
+U_STILL = 1e-5  # fraction of the thrust range per sample
 CYCLE_WINDOW = 100
 CYCLE_SAME = 1e-9  # z_{k+2} == z_k, in normalised units (u / range, alpha in rad)
 CYCLE_MOVED = 1e-6  # z_{k+1} != z_k
@@ -339,10 +343,11 @@ class RunResult:
 
 
 def sample_limit(vessel: Vessel) -> int:
-    """Samples for the slowest azimuth to turn a full circle at its rate limit, plus EXTRA_TIME, capped."""
+    """Samples for the slowest azimuth to turn a full circle at its rate limit, plus EXTRA_TIME and the
+    global search's whole budget for one command, capped."""
     rates = vessel.rate_max[vessel.rate_max > 0]
     turn = 2.0 * math.pi / float(rates.min()) if rates.size else 0.0
-    return min(MAX_SAMPLES, math.ceil((turn + EXTRA_TIME) / vessel.sample_time))
+    return min(MAX_SAMPLES, math.ceil((turn + EXTRA_TIME) / vessel.sample_time) + search_samples())
 
 
 def run_allocator(allocator: Allocator, tau: Array, faults: BoolArray | None, limit: int) -> RunResult:
@@ -370,7 +375,8 @@ def run_allocator(allocator: Allocator, tau: Array, faults: BoolArray | None, li
         still = still + 1 if dz[m:].max() < ALPHA_STILL and dz[:m].max() < U_STILL else 0
         tail.append(z)
         z_prev = z
-        if still >= SETTLE_WINDOW:
+        # Ended: still, and the allocator's global search has had all its time (it may still move it).
+        if still >= SETTLE_WINDOW and n >= search_samples():
             break
     converged = still >= SETTLE_WINDOW
     final = allocator.state

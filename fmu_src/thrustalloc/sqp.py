@@ -16,8 +16,9 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
   the Lagrangian is u_i lambda' b_i (lambda = 2 Q s, the force rows' multipliers). At an optimum it is
   W'(u_i) u_i = 1.5 k |u_i|^{3/2} > 0: without it the QP has only Omega in alpha, so with small Omega the
   azimuths 2-cycle at the full rate step. We add max(0, u_i lambda' b_i) with lambda from the previous
-  QP, plus the positive (Gauss-Newton) part of the penalty's curvature; Omega is then a wear/damping
-  weight, not a stability requirement.
+  QP, plus the penalty's own curvature (diagonal, exact, where positive: the penalty is only linear in
+  (8), and on a large vessel with a large rho its curvature is what limits the step); Omega is then a
+  wear/damping weight, not a stability requirement.
 - Line search: the QP's solution d is a descent direction of phi (its model has phi's gradient and is
   convex), and the step z_k + t d, t = 1, 1/2, ..., is accepted at the first t with sufficient decrease
   (Armijo on the QP's predicted decrease). With a constant command phi then decreases every sample, so
@@ -219,8 +220,8 @@ class SqpStep:
 
     def _penalty(self, lin: Linearisation, bounds: SampleBounds) -> tuple[list[float], list[float]]:
         """Gradient of rho/(eps + det) at alpha_k (or one step along the escape direction when alpha_k is
-        an exactly singular stationary point: see escape.py), and the diagonal of its Gauss-Newton
-        curvature rho''(det) (d det/d alpha_i)^2 >= 0."""
+        an exactly singular stationary point: see escape.py), and the diagonal of its curvature
+        P''(det) (d det/d alpha_i)^2 + P'(det) d2 det/d alpha_i^2, where positive (P = rho/(eps + det))."""
         w, m = self.weights, self._m
         if not w.rho:
             return [0.0] * m, [0.0] * m
@@ -230,7 +231,9 @@ class SqpStep:
         e = w.epsilon + at.det
         slope = -w.rho / (e * e)
         curv = 2.0 * w.rho / (e * e * e)
-        return [slope * g for g in at.det_grad], [curv * g * g for g in at.det_grad]
+        second = at.det_curv or [0.0] * m
+        hess = [curv * g * g + slope * h for g, h in zip(at.det_grad, second, strict=False)]
+        return [slope * g for g in at.det_grad], [h if h > 0.0 else 0.0 for h in hess]
 
     def _solve(self, problem: QPProblem, scaling: list[float], z_k: list[float], bounds: SampleBounds) -> QPSolution:
         """The backend's solution, with the azimuths chosen against the thrust bounds without their rate
@@ -359,10 +362,11 @@ class SqpStep:
                 best = (phi, t, z, lin_t)
             t *= 0.5
         if best is not None and best[0] < phi0:
-            # No sufficient decrease (the model's idle-thruster or escape terms are not phi's), but a decrease.
+            # No sufficient decrease (near a singular point the escape's gradient is not phi's), but a decrease.
             return StepResult(best[2], best[3], sol, path, new_lam, best[1])
         z = [lo_i if v < lo_i else hi_i if v > hi_i else v for v, lo_i, hi_i in zip(z_k, lo, hi, strict=False)]
-        return StepResult(z, self.layout.linearise(z[m:], healthy), sol, "held", list(lam), 0.0)
+        # Held, but with the QP's multipliers: they tell reposition_idle where idle thrusters would help.
+        return StepResult(z, self.layout.linearise(z[m:], healthy), sol, "held", new_lam, 0.0)
 
 
 def _model_decrease(p: QPProblem, x: list[float], q: list[float]) -> float:
@@ -384,13 +388,16 @@ def _thrust_correction(
     lo: list[float], hi: list[float],
 ) -> list[float]:
     """u + du with B du = planned - B u in the QP's weighted least-squares sense (thrust weights 1/s_u^2,
-    force error weights 1/s_q^2 = 2Q), clipped to the thrust bounds: the second-order correction."""
+    force error weights 1/s_q^2 = 2Q), clipped to the thrust bounds: the second-order correction.
+    Thrusters pinned this sample (faulted, or lo = hi) take no part."""
     e0 = e1 = e2 = 0.0
     g00 = g01 = g02 = g11 = g12 = g22 = 0.0
-    for (b0, b1, b2), ui, su in zip(lin.b, u, s_u, strict=False):
+    for (b0, b1, b2), ui, su, lo_i, hi_i in zip(lin.b, u, s_u, lo, hi, strict=False):
         e0 += b0 * ui
         e1 += b1 * ui
         e2 += b2 * ui
+        if lo_i >= hi_i:
+            continue
         w = su * su
         g00 += w * b0 * b0
         g01 += w * b0 * b1
@@ -413,6 +420,9 @@ def _thrust_correction(
     y2 = (c02 * e0 + c12 * e1 + c22 * e2) / det
     out = []
     for (b0, b1, b2), ui, su, lo_i, hi_i in zip(lin.b, u, s_u, lo, hi, strict=False):
+        if lo_i >= hi_i:
+            out.append(ui)
+            continue
         v = ui + su * su * (b0 * y0 + b1 * y1 + b2 * y2)
         out.append(lo_i if v < lo_i else hi_i if v > hi_i else v)
     return out
