@@ -17,9 +17,9 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   state, so a saved and restored allocator continues bit for bit.
 - If the best configuration found is more than MIGRATE_GAIN better than the local minimum reached from
   the current configuration (or than where the allocator is now), it becomes the target: the azimuths
-  that must move turn toward it at their rate limit (the shorter way round for full-circle azimuths; sectors are intervals, so the straight
-  path stays inside), while the per-sample QP allocates thrust and the other azimuths to track the
-  command (Status.MIGRATING). On arrival the per-sample SQP takes over, inside the target's basin. A
+  that must move turn toward it at their rate limit (the shorter way round for full-circle azimuths;
+  sectors are intervals, so the straight path stays inside), while the per-sample QP allocates thrust
+  and the other azimuths to track the command (Status.MIGRATING). On arrival the per-sample SQP takes over, inside the target's basin. A
   material change of the command or of the faults cancels the migration and starts a new search.
 """
 
