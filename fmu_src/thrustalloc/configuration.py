@@ -19,8 +19,9 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   the current configuration (or than where the allocator is now), it becomes the target: the azimuths
   that must move turn toward it at their rate limit (the shorter way round for full-circle azimuths;
   sectors are intervals, so the straight path stays inside), while the per-sample QP allocates thrust
-  and the other azimuths to track the command (Status.MIGRATING). On arrival the per-sample SQP takes over, inside the target's basin. A
-  material change of the command or of the faults cancels the migration and starts a new search.
+  and the other azimuths to track the command (Status.MIGRATING). On arrival the per-sample SQP takes
+  over, inside the target's basin. A material change of the command or of the faults cancels the
+  migration and starts a new search.
 """
 
 from __future__ import annotations
