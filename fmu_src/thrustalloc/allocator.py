@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from .configuration import ARRIVED, ConfigurationSearch, SearchState
 from .effectiveness import Linearisation
 from .qp import DEFAULT_BACKEND, QPProblem, make_backend
-from .sqp import SampleBounds, SqpStep
+from .sqp import SampleBounds, SqpStep, achieved
 from .vessel import Vessel, Weights
 
 Array = NDArray[np.float64]
@@ -388,13 +388,7 @@ class Allocator:
         if self._any_full_circle:
             z_k = self._wrapped(z_k)
             lin = self._sqp.layout.linearise(z_k[m:], bounds.healthy)
-        ax = ay = an = power = 0.0
-        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=False):
-            ax += b0 * ui
-            ay += b1 * ui
-            an += b2 * ui
-            au = abs(ui)
-            power += k * au * math.sqrt(au)  # W = k |u|^{3/2}, as cost.power
+        ax, ay, an, power = achieved(lin, u, self._k)
         slack = [t[0] - ax, t[1] - ay, t[2] - an]
         lx, ly, ln = self._saturation
         if abs(slack[0]) > lx or abs(slack[1]) > ly or abs(slack[2]) > ln:

@@ -143,13 +143,7 @@ class SqpStep:
     # --- the merit function ------------------------------------------------------------------------
     def merit(self, tau: list[float], lin: Linearisation, u: list[float], alpha_prev: list[float]) -> float:
         """phi at (u, lin.alpha): criterion (3) with s = tau - B(alpha) u (module docstring)."""
-        ax = ay = an = power = 0.0
-        for (b0, b1, b2), ui, k in zip(lin.b, u, self._k, strict=False):
-            ax += b0 * ui
-            ay += b1 * ui
-            an += b2 * ui
-            au = abs(ui)
-            power += k * au * math.sqrt(au)
+        ax, ay, an, power = achieved(lin, u, self._k)
         q0, q1, q2 = self._q
         s0, s1, s2 = tau[0] - ax, tau[1] - ay, tau[2] - an
         phi = power + q0 * s0 * s0 + q1 * s1 * s1 + q2 * s2 * s2
@@ -367,6 +361,18 @@ class SqpStep:
         z = [lo_i if v < lo_i else hi_i if v > hi_i else v for v, lo_i, hi_i in zip(z_k, lo, hi, strict=False)]
         # Held, but with the QP's multipliers: they tell reposition_idle where idle thrusters would help.
         return StepResult(z, self.layout.linearise(z[m:], healthy), sol, "held", new_lam, 0.0)
+
+
+def achieved(lin: Linearisation, u: list[float], k: list[float]) -> tuple[float, float, float, float]:
+    """B(alpha) u (X, Y, N) and the power sum k |u|^{3/2} (as cost.power), in plain floats."""
+    ax = ay = an = power = 0.0
+    for (b0, b1, b2), ui, ki in zip(lin.b, u, k, strict=False):
+        ax += b0 * ui
+        ay += b1 * ui
+        an += b2 * ui
+        au = abs(ui)
+        power += ki * au * math.sqrt(au)
+    return ax, ay, an, power
 
 
 def _model_decrease(p: QPProblem, x: list[float], q: list[float]) -> float:
