@@ -126,8 +126,8 @@ class Allocator:
         alternate = make_backend("osqp" if backend == "daqp" else "daqp")
         self._sqp = SqpStep(vessel, check_weights(weights or vessel.weights, vessel.m), self.backend, alternate)
         self.sqp_iterations = sqp_iterations
-        self._m = m = v.m
-        self._full_circle = [bool(f) for f in getattr(v, "full_circle", np.zeros(m, bool))]
+        self._m = v.m
+        self._full_circle = v.full_circle.tolist()
         self._any_full_circle = any(self._full_circle)
         # z = (u, alpha) as one list of floats: limits, rates and the recovery act on it element-wise.
         # A full-circle azimuth has no end stops: only its rate bounds it.

@@ -44,7 +44,7 @@ class EscapeDirection:
         self.vessel = vessel
         self._last: tuple[bytes, Array] | None = None
         # Full-circle azimuths have no end stops: the look-ahead is not clipped for them.
-        full = getattr(vessel, "full_circle", np.zeros(vessel.m, bool))
+        full = vessel.full_circle
         self._a_min = np.where(full, -np.inf, vessel.alpha_min)
         self._a_max = np.where(full, np.inf, vessel.alpha_max)
 

@@ -74,7 +74,7 @@ COMMAND_FRACTION = (0.2, 0.6)  # random commands use 20-60 % of each thruster's 
 
 def full_circle_mask(vessel: Vessel) -> BoolArray:
     """Which thrusters may turn without sector limits (attribute added to Vessel later; none until then)."""
-    return np.asarray(getattr(vessel, "full_circle", np.zeros(vessel.m, bool)), dtype=bool).reshape(vessel.m)
+    return np.asarray(vessel.full_circle, dtype=bool).reshape(vessel.m)
 
 
 def fixed_mask(vessel: Vessel) -> BoolArray:
