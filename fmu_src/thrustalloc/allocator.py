@@ -22,7 +22,7 @@ from .configuration import ARRIVED, ConfigurationSearch, SearchState
 from .effectiveness import Linearisation
 from .qp import DEFAULT_BACKEND, QPProblem, make_backend
 from .sqp import SampleBounds, SqpStep, achieved
-from .vessel import Vessel, Weights
+from .vessel import Vessel, Weights, wrap_angle
 
 Array = NDArray[np.float64]
 
@@ -31,7 +31,6 @@ Array = NDArray[np.float64]
 TAU_CLAMP_FACTOR = 10.0
 # Slack above this fraction of the attainable range counts as "command not attained".
 SATURATION_FRACTION = 1e-3
-TWO_PI = 2.0 * math.pi
 
 
 class Status(enum.IntFlag):
@@ -99,12 +98,6 @@ class AllocatorState:
         v = np.frombuffer(data, dtype="<f8", offset=8).astype(float)
         return cls(v[:m].copy(), v[m : 2 * m].copy(), v[2 * m : 2 * m + 3].copy(), v[2 * m + 3 : 2 * m + 6].copy(),
                    v[2 * m + 6 :].copy())
-
-
-def wrap_angle(a: float) -> float:
-    """a in (-pi, pi]."""
-    w = math.remainder(a, TWO_PI)
-    return w + TWO_PI if w <= -math.pi else w
 
 
 class Allocator:
