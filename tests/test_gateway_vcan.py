@@ -79,6 +79,15 @@ class Gw:
             self.last_sent = time.monotonic()
             self.peer.pump(self.T)
 
+    def drive_until_running(self, tau: tuple[float, float, float], max_cycles: int) -> None:
+        """Drive until the gateway reports RUNNING: its first allocation steps (the FMU's first global
+        search, the escape from the singular start) take far longer under the VM's emulated CPU."""
+        for _ in range(max_cycles):
+            self.drive(tau, 1)
+            if self.peer.snap.status.get("State") == STATE_RUNNING:
+                return
+        raise AssertionError(f"not RUNNING within {max_cycles} cycles: {self.peer.snap.status}")
+
     def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> int:
         """Drive until the allocator reports the command attained (azimuths move at 1 deg/s, so after a
         reconfiguration that takes a while); every cycle's setpoints must be consistent on the way."""
@@ -159,6 +168,7 @@ def _attained(g: Gw) -> bool:
 
 def test_setpoints_match_an_attainable_command(gw: Gw) -> None:
     tau = (100000.0, 0.0, 100000.0)
+    gw.drive_until_running(tau, 300)
     gw.drive(tau, 12)
     assert _attained(gw)
     s = gw.peer.snap
