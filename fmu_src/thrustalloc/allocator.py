@@ -290,7 +290,7 @@ class Allocator:
     def _lin_for(self, healthy: tuple[bool, ...] | None) -> Linearisation:
         """The linearisation at the current azimuths with det(B B^T) over this sample's healthy thrusters."""
         lin = self._lin
-        if lin.healthy != healthy and not (healthy is None and lin.healthy is None):
+        if lin.healthy != healthy:
             lin = self._sqp.layout.linearise(self._z[self._m :], healthy)
         return lin
 
@@ -379,8 +379,9 @@ class Allocator:
 
         u = z_k[:m]
         if self._any_full_circle:
+            # Wrapping by 2 pi changes no cosine: B, det and their derivatives stay, only the angles move.
             z_k = self._wrapped(z_k)
-            lin = self._sqp.layout.linearise(z_k[m:], bounds.healthy)
+            lin = replace(lin, alpha=z_k[m:])
         ax, ay, an, power = achieved(lin, u, self._k)
         slack = [t[0] - ax, t[1] - ay, t[2] - an]
         lx, ly, ln = self._saturation
