@@ -19,6 +19,7 @@ from hypothesis import strategies as st
 from numpy.typing import NDArray
 
 from thrustalloc import Allocator, Status
+from thrustalloc.optimality import evaluate_case
 from thrustalloc.vessel import Thruster, Vessel, VesselError, load_vessel
 
 Array = NDArray[np.float64]
@@ -141,9 +142,9 @@ def test_bad_new_keys_name_file_and_field(case: str) -> None:
 
 
 @st.composite
-def _random_bused_vessels(draw: st.DrawFn, zones: bool = False, loss: bool = False) -> Vessel:
+def _random_bused_vessels(draw: st.DrawFn, zones: bool = False, loss: bool = False, power: bool = True) -> Vessel:
     """2-6 thrusters (full-circle or sector azimuths, reversible or not, fixed reversible tunnels with their
-    own reverse k), each on one of 1-3 buses with a random available power."""
+    own reverse k), each on one of 1-3 buses with a random available power (none if not `power`)."""
     m = draw(st.integers(2, 6))
     n_bus = draw(st.integers(1, min(3, m)))
     ths: list[dict[str, Any]] = []
@@ -190,7 +191,8 @@ def _random_bused_vessels(draw: st.DrawFn, zones: bool = False, loss: bool = Fal
     d = paper_dict()
     d["name"] = "random_bused"
     d["thruster"] = ths
-    d["bus"] = [{"name": f"b{j}", "power_available_W": draw(st.floats(1e5, 5e6))} for j in range(n_bus)]
+    d["bus"] = [{"name": f"b{j}", **({"power_available_W": draw(st.floats(1e5, 5e6))} if power else {})}
+                for j in range(n_bus)]
     d["weights"].update(omega_W_per_rad2=draw(st.floats(1e3, 1e6)), rho_W_m2=draw(st.sampled_from([0.0, 3e5])))
     return make_vessel(d, source="random_bused.toml")
 
@@ -540,6 +542,18 @@ def test_no_output_points_into_a_zone_with_more_thrust_than_allowed(v: Vessel, s
         assert np.all(r.alpha >= v.alpha_min - TOL) and np.all(r.alpha <= v.alpha_max + TOL)
         assert np.all(r.u[~faults] >= v.u_min[~faults] - TOL) and np.all(r.u <= v.u_max + TOL)
         assert np.all(r.u[faults] == 0.0)
+
+
+@pytest.mark.parametrize(("name", "scenario", "index"), [
+    ("psv_2azi_2tunnel", "intact", 6),  # 5.7 % above when the search ignored the zones
+    ("drillship_6azi", "intact", 0),  # 184 %
+    ("drillship_6azi", "fault", 10),  # the target at a piece's edge: rounding made it a crossing, forever
+])
+def test_library_vessels_with_zones_reach_the_global_optimum(name: str, scenario: str, index: int) -> None:
+    """Cases of the optimality study (seed 0) that ended far above the reference or never settled."""
+    r = evaluate_case(load_vessel(name), scenario, index, 0)
+    assert r.converged and not r.cycling
+    assert r.gap <= 0.01, r.gap
 
 
 def _far_side_vessel(full_circle: bool, zone: tuple[float, float], init: float) -> Vessel:

@@ -445,13 +445,14 @@ class Allocator:
         return lin
 
     def _migrate(
-        self, z_k: list[float], bounds: SampleBounds, s: SearchState
+        self, z_k: list[float], bounds: SampleBounds, s: SearchState, tau: list[float]
     ) -> tuple[list[float], SampleBounds, bool]:
         """Turn the azimuths toward the search's target at their rate limit, pinned there for this sample
         (configuration.py). Those that have arrived stay pinned at the target until all have (released
         one by one, the QP would move them away and the migration would pull them back: a 2-cycle); then
-        the target is cleared and the per-sample SQP takes over."""
-        m = self._m
+        the target is cleared and the per-sample SQP takes over. A zoned azimuth turns inside its piece; a
+        target in another piece starts a crossing (zones.py), which _zone_bounds then runs."""
+        m, zones = self._m, self._zones
         assert s.target is not None
         lo, hi, z = list(bounds.lo), list(bounds.hi), list(z_k)
         moving = False
@@ -459,7 +460,23 @@ class Allocator:
             if lo[m + i] >= hi[m + i]:
                 continue  # fixed or faulted
             a = z[m + i]
-            delta = wrap_angle(target - a) if self._full_circle[i] else target - a
+            zm = zones[i] if zones is not None else None
+            if zm is not None:
+                goal: float | None = None
+                if self._crossing[i] is None:
+                    # The cheaper way (zones.py): inside the piece, or through a zone when that is shorter.
+                    way = zm.route(a, target)
+                    if zm.piece_at(a) is not None and not zm.through_zone(a, way):
+                        goal = way.target
+                    else:
+                        self._crossing[i] = way
+                        self._cross_tau[i] = list(tau)  # the command's one crossing
+                if goal is None:
+                    moving = True  # crossing: _zone_bounds turns it
+                    continue
+                delta = goal - a
+            else:
+                delta = wrap_angle(target - a) if self._full_circle[i] else target - a
             new = min(max(a + delta, lo[m + i]), hi[m + i])
             moving = moving or abs(delta) > ARRIVED
             z[m + i] = lo[m + i] = hi[m + i] = new
@@ -467,21 +484,6 @@ class Allocator:
             s.target = None
             return z_k, bounds, False
         return z, replace(bounds, lo=lo, hi=hi), True
-
-    def _drop_crossing_target(self, s: SearchState) -> None:
-        """The search's target is dropped if a zoned azimuth would have to leave its piece to reach it (the
-        migration turns straight, or the shorter way round: zones.py decides crossings)."""
-        assert s.target is not None and self._zones is not None
-        m = self._m
-        for i, zm in enumerate(self._zones):
-            if zm is None:
-                continue
-            a = self._z[m + i]
-            piece = zm.piece_at(a)
-            goal = a + wrap_angle(s.target[i] - a) if self._full_circle[i] else s.target[i]
-            if piece is None or self._crossing[i] is not None or not piece[0] <= goal <= piece[1]:
-                s.target = None
-                return
 
     def _zone_bounds(
         self, z_k: list[float], bounds: SampleBounds, lam: list[float], tau: list[float]
@@ -606,10 +608,8 @@ class Allocator:
         if search is not None:
             if search.changed(self._search_state, t, bounds.healthy):
                 search.begin(self._search_state, t, bounds.healthy, z_k, lam)
-            if self._search_state.target is not None and self._zones is not None:
-                self._drop_crossing_target(self._search_state)
             if self._search_state.target is not None:
-                z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state)
+                z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state, t)
                 if moved:
                     status |= _MIGRATING
         z_k, bounds, repositioned = self._sqp.reposition_idle(lin, z_k, bounds, lam, self._full_circle)

@@ -25,6 +25,9 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   and the other azimuths to track the command (Status.MIGRATING). On arrival the per-sample SQP takes
   over, inside the target's basin. A material change of the command or of the faults cancels the
   migration and starts a new search.
+- Forbidden zones: each start is moved to its nearest allowed angle and solved inside that allowed piece
+  (the per-sample QP's rule too: an azimuth stays in its piece), so the starts cover the pieces and every
+  target lies in one. A target in another piece is reached by a crossing (zones.py).
 """
 
 from __future__ import annotations
@@ -38,6 +41,7 @@ from numpy.typing import NDArray
 from .qp import QPBackend
 from .sqp import SampleBounds, SqpStep
 from .vessel import Vessel, Weights
+from .zones import zone_maps
 
 Array = NDArray[np.float64]
 
@@ -150,6 +154,7 @@ class ConfigurationSearch:
         self._u_min, self._u_max = vessel.u_min.tolist(), vessel.u_max.tolist()
         self._tau_scale = (0.02 * vessel.tau_bound).tolist()
         self.any_azimuth = any(self._azimuth)
+        self._zones = zone_maps(vessel.thrusters)  # each start stays in the allowed piece it starts in
         self.iterations_run = 0  # local iterations this object has run, ever: for tests and benchmarks
 
     def set_weights(self, weights: Weights) -> None:
@@ -209,10 +214,16 @@ class ConfigurationSearch:
         z = s.z
         lo = [u if h else 0.0 for u, h in zip(self._u_min, self._healthy(s), strict=False)]
         hi = [u if h else 0.0 for u, h in zip(self._u_max, self._healthy(s), strict=False)]
+        zones = self._zones
         for i, a in enumerate(z[m:]):
             if self._healthy(s)[i]:
-                lo.append(max(self._a_min[i], a - s.radius))
-                hi.append(min(self._a_max[i], a + s.radius))
+                a_lo, a_hi = max(self._a_min[i], a - s.radius), min(self._a_max[i], a + s.radius)
+                zm = zones[i] if zones is not None else None
+                piece = zm.piece_at(a) if zm is not None else None
+                if piece is not None:  # (_start put every zoned azimuth in a piece; the bounds keep it there)
+                    a_lo, a_hi = max(a_lo, piece[0]), min(a_hi, piece[1])
+                lo.append(a_lo)
+                hi.append(a_hi)
             else:
                 lo.append(a)
                 hi.append(a)
@@ -277,9 +288,14 @@ class ConfigurationSearch:
                     hi = math.pi if self._full_circle[i] else self._a_max[i]
                     alpha[i] = lo + h * (hi - lo)
         healthy = self._healthy(s)
+        zones = self._zones
         for i in range(m):
             if not healthy[i]:
                 alpha[i] = z_now[m + i]  # a faulted azimuth is held where it is
+            elif zones is not None:
+                zm = zones[i]
+                if zm is not None:
+                    alpha[i] = zm.nearest_allowed(alpha[i])  # a start in a zone (or crossing one): its edge
         s.start, s.iteration, s.radius = index, 0, TRUST_REGION
         s.z = u + alpha
         s.lam = list(lam)

@@ -25,8 +25,12 @@ union of closed pieces (vessel.zone_layout), and the feasible set of (u, alpha) 
   edge while the thrust ramps down at its limit. So no output ever points into a zone with more thrust.
 - A crossing, once started, runs to its end (no reversal inside a zone); faults suspend it (a faulted
   azimuth holds). An azimuth found inside a zone while not crossing (a state set from outside) leaves it
-  by the nearer edge. The global configuration search does not know the zones: a migration target that
-  would need a crossing is dropped (the per-sample rule above decides crossings).
+  by the nearer edge.
+- The global configuration search (configuration.py) solves each start inside the allowed piece it
+  starts in, so its targets lie in allowed pieces and the search covers the pieces through its starts. A
+  migration takes the cheaper way to its target by the rules above (inside the piece, or through a zone
+  when that is shorter, or to another piece); a way through a zone is a crossing, started by the
+  migration and counted as the command's one crossing.
 """
 
 from __future__ import annotations
@@ -128,11 +132,19 @@ class ZoneMap:
             # The best direction is reachable without leaving the piece, or the azimuth is not yet at the
             # edge the QP pushes it to: the per-sample QP is still on its way (and lambda with it).
             return None
-        target = self._nearest_allowed(best)
+        target = self.nearest_allowed(best)
         gain = c * math.cos(target) + d * math.sin(target) - (c * math.cos(local) + d * math.sin(local))
         if gain < CROSS_GAIN * r:
             return None
-        return self._route(a, target)
+        return self.route(a, target)
+
+    def through_zone(self, a: float, way: Crossing) -> bool:
+        """Whether the way from a touches a zone's interior; an end within EDGE of a zone's edge does not count
+        (an azimuth at its piece's edge is allowed, and rounding must not make it a crossing)."""
+        d = way.direction
+        if (way.target - a) * d <= 2.0 * EDGE:
+            return False
+        return self.level_on_arc(a + d * EDGE, way.target - d * EDGE) < math.inf
 
     def first_exit(self, a: float, direction: int) -> float:
         """The first allowed angle from a (inside a zone) in `direction`."""
@@ -149,7 +161,7 @@ class ZoneMap:
                 break
         return p
 
-    def _nearest_allowed(self, angle: float) -> float:
+    def nearest_allowed(self, angle: float) -> float:
         """The allowed angle nearest `angle` (circular distance on a full circle)."""
         best, dist = angle, math.inf
         for turn in self._turns():
@@ -160,7 +172,7 @@ class ZoneMap:
                     best, dist = p - turn, dd
         return best
 
-    def _route(self, a: float, target: float) -> Crossing:
+    def route(self, a: float, target: float) -> Crossing:
         """The way to the target: in a sector the only one; on a full circle the way whose length plus its
         length inside zones is smaller (through the zone, or round the other way when that is shorter)."""
         if not self.full:
