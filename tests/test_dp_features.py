@@ -544,6 +544,25 @@ def test_no_output_points_into_a_zone_with_more_thrust_than_allowed(v: Vessel, s
         assert np.all(r.u[faults] == 0.0)
 
 
+# Derandomised like test_convergence's settling test: the same vessels on every run. Several hundred other
+# random examples were run while writing it: none ended more than 1 % above the reference; a few were still
+# creeping (below).
+@settings(max_examples=15, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(_random_bused_vessels(zones=True, power=False), st.integers(0, 2**16),
+       st.sampled_from(["intact", "fault", "fault_cleared"]))
+def test_zoned_vessels_end_at_the_global_optimum_from_any_start(v: Vessel, seed: int, scenario: str) -> None:
+    """A random constant command from random allowed azimuths (after a fault, and after clearing it) ends
+    within 1 % of the multistart reference over the zones' convex regions, settled: the global search looks
+    in every region (zones that allow some thrust among them) and the migration crosses zones to get there."""
+    assume(v.has_zones)
+    r = evaluate_case(v, scenario, 0, seed, starts=24)
+    assert not r.cycling
+    assert r.gap <= 0.01, (r.gap, r.alpha_end, r.alpha_ref)
+    # Settled, or creeping: a lightly loaded azimuth (a few hundred N) turns its last hundredths of a degree
+    # at Omega's pace, worth ~1e-4 of the criterion (test_convergence.STILL).
+    assert r.converged or r.tail_motion < 1e-3, r.tail_motion
+
+
 @pytest.mark.parametrize(("name", "scenario", "index"), [
     ("psv_2azi_2tunnel", "intact", 6),  # 5.7 % above when the search ignored the zones
     ("drillship_6azi", "intact", 0),  # 184 %

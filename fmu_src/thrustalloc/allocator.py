@@ -185,7 +185,7 @@ class Allocator:
         self._saturation = (SATURATION_FRACTION * tau_bound).tolist()
         # The global configuration search (configuration.py), for vessels with an azimuth to place.
         # DAQP whatever the per-sample backend: exact and stateless, so a restored state continues bit for bit.
-        # Forbidden zones (zones.py): each zoned azimuth's pieces, and the crossings in progress.
+        # Forbidden zones (zones.py): each zoned azimuth's regions, and the crossings in progress.
         self._zones = zone_maps(v.thrusters)
         self._crossing: list[Crossing | None] = [None] * v.m
         self._cross_tau: list[list[float] | None] = [None] * v.m  # the command when each last crossing began
@@ -450,8 +450,8 @@ class Allocator:
         """Turn the azimuths toward the search's target at their rate limit, pinned there for this sample
         (configuration.py). Those that have arrived stay pinned at the target until all have (released
         one by one, the QP would move them away and the migration would pull them back: a 2-cycle); then
-        the target is cleared and the per-sample SQP takes over. A zoned azimuth turns inside its piece; a
-        target in another piece starts a crossing (zones.py), which _zone_bounds then runs."""
+        the target is cleared and the per-sample SQP takes over. A zoned azimuth turns inside its region; a
+        target in another region starts a crossing (zones.py), which _zone_bounds then runs."""
         m, zones = self._m, self._zones
         assert s.target is not None
         lo, hi, z = list(bounds.lo), list(bounds.hi), list(z_k)
@@ -464,9 +464,9 @@ class Allocator:
             if zm is not None:
                 goal: float | None = None
                 if self._crossing[i] is None:
-                    # The cheaper way (zones.py): inside the piece, or through a zone when that is shorter.
+                    # The cheaper way (zones.py): inside the region, or through a zone when that is shorter.
                     way = zm.route(a, target)
-                    if zm.piece_at(a) is not None and not zm.through_zone(a, way):
+                    if zm.region_at(a) is not None and not zm.through_zone(a, way):
                         goal = way.target
                     else:
                         self._crossing[i] = way
@@ -488,7 +488,7 @@ class Allocator:
     def _zone_bounds(
         self, z_k: list[float], bounds: SampleBounds, lam: list[float], tau: list[float]
     ) -> tuple[list[float], SampleBounds, bool]:
-        """Forbidden zones for this sample (zones.py): an azimuth stays in its piece, or crosses at its rate
+        """Forbidden zones for this sample (zones.py): an azimuth stays in its region, or crosses at its rate
         limit with the thrust at most the zone's level while its swept arc touches the zone. Last of the
         bound rules before the QP, so it overrides a migration or an idle repositioning."""
         assert self._zones is not None
@@ -504,24 +504,30 @@ class Allocator:
                 continue  # no zones, or faulted: it holds its azimuth (a crossing waits)
             a0 = prev[m + i]
             cr = self._crossing[i]
-            piece = zm.piece_at(a0) if cr is None else None
+            region = zm.region_at(a0) if cr is None else None
             last = self._cross_tau[i]
-            if cr is None and (piece is None or last is None or any(
+            if cr is None and (region is None or last is None or any(
                 abs(a - b) > lim for a, b, lim in zip(tau, last, self._cross_change, strict=False)
             )):
                 # One crossing per command: the next needs a material change of the command (or the azimuth
                 # is inside a zone and leaves it), so a constant command cannot make a thruster cross to
                 # and fro (its thrust, reduced while crossing, moves the prices that started the crossing).
-                cr = zm.plan(a0, lam, piece)
+                cr = zm.plan(a0, lam, region)
                 if cr is not None:
                     self._crossing[i] = cr
                     self._cross_tau[i] = list(tau)
             if cr is None:
-                assert piece is not None
-                a_lo, a_hi = max(lo[m + i], piece[0]), min(hi[m + i], piece[1])
-                if a_lo > a_hi:  # pinned outside the piece by a migration or repositioning: to its edge
-                    a_lo = a_hi = min(max(z[m + i], piece[0]), piece[1])
+                assert region is not None
+                a_lo, a_hi = max(lo[m + i], region[0]), min(hi[m + i], region[1])
+                if a_lo > a_hi:  # pinned outside the region by a migration or repositioning: to its edge
+                    a_lo = a_hi = min(max(z[m + i], region[0]), region[1])
                 lo[m + i], hi[m + i] = a_lo, a_hi
+                level = region[2]
+                if level < hi[i]:  # resting in a zone that allows some thrust: at most that
+                    hi[i] = level
+                    lo[i] = min(lo[i], level)
+                    if free_hi is not None:
+                        free_hi[i] = min(free_hi[i], level)
                 zi = min(max(z[m + i], a_lo), a_hi)
                 if zi != z[m + i]:
                     if not moved:
@@ -554,7 +560,7 @@ class Allocator:
             z[m + i] = new
             bounds.contain_state = False
             if (new - target) * d >= 0.0:
-                self._crossing[i] = None  # arrived: the next sample it is in the target piece
+                self._crossing[i] = None  # arrived: the next sample it is in the target region
         return z, bounds, moved
 
     def qp(

@@ -25,9 +25,9 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   and the other azimuths to track the command (Status.MIGRATING). On arrival the per-sample SQP takes
   over, inside the target's basin. A material change of the command or of the faults cancels the
   migration and starts a new search.
-- Forbidden zones: each start is moved to its nearest allowed angle and solved inside that allowed piece
-  (the per-sample QP's rule too: an azimuth stays in its piece), so the starts cover the pieces and every
-  target lies in one. A target in another piece is reached by a crossing (zones.py).
+- Forbidden zones: each start is moved to its nearest allowed angle and solved inside that region (an
+  allowed piece, or a zone at its allowed thrust: the per-sample rule too, zones.py), so the starts cover
+  the regions and every target lies in one. A target in another region is reached by a crossing.
 """
 
 from __future__ import annotations
@@ -154,7 +154,7 @@ class ConfigurationSearch:
         self._u_min, self._u_max = vessel.u_min.tolist(), vessel.u_max.tolist()
         self._tau_scale = (0.02 * vessel.tau_bound).tolist()
         self.any_azimuth = any(self._azimuth)
-        self._zones = zone_maps(vessel.thrusters)  # each start stays in the allowed piece it starts in
+        self._zones = zone_maps(vessel.thrusters)  # each start stays in the region it starts in
         self.iterations_run = 0  # local iterations this object has run, ever: for tests and benchmarks
 
     def set_weights(self, weights: Weights) -> None:
@@ -219,9 +219,11 @@ class ConfigurationSearch:
             if self._healthy(s)[i]:
                 a_lo, a_hi = max(self._a_min[i], a - s.radius), min(self._a_max[i], a + s.radius)
                 zm = zones[i] if zones is not None else None
-                piece = zm.piece_at(a) if zm is not None else None
-                if piece is not None:  # (_start put every zoned azimuth in a piece; the bounds keep it there)
-                    a_lo, a_hi = max(a_lo, piece[0]), min(a_hi, piece[1])
+                region = zm.region_at(a) if zm is not None else None
+                if region is not None:  # (_start put every zoned azimuth in a region; the bounds keep it there)
+                    a_lo, a_hi = max(a_lo, region[0]), min(a_hi, region[1])
+                    hi[i] = min(hi[i], region[2])
+                    lo[i] = min(lo[i], region[2])
                 lo.append(a_lo)
                 hi.append(a_hi)
             else:

@@ -1,17 +1,22 @@
-"""Forbidden zones of azimuth thrusters: each sample, the convex piece an azimuth stays in, and crossings.
+"""Forbidden zones of azimuth thrusters: each sample, the convex region an azimuth stays in, and crossings.
 
 A zone is an open angle interval in which the thrust may be at most the zone's allowed level (0: none),
 e.g. where the thruster's race would hit another thruster or the skeg. The allowed angles are then a
 union of closed pieces (vessel.zone_layout), and the feasible set of (u, alpha) is not convex. Decision:
 
-- Each sample an azimuth that is not crossing stays in the piece it is in: its azimuth bounds for the
-  sample are intersected with that piece. The QP stays convex; the swept arc and the output stay in the
-  piece, so no zone is touched.
-- A crossing starts when the per-sample QP has taken the azimuth to the edge of its piece (the bound is
+- The azimuth rests in a region: an allowed piece (any thrust), or a zone that allows some thrust (at
+  most its level; the file's u_allowed_N is "the most thrust allowed pointing inside", and the static
+  capability analysis and the optimality reference use the zone the same way). A zone that allows none
+  is only crossed. Pieces come first: a piece's edge is the piece's.
+- Each sample an azimuth that is not crossing stays in the region it is in: its azimuth bounds for the
+  sample are intersected with that region, its thrust bound with the region's level. The QP stays
+  convex; the swept arc and the output stay in the region, so no other zone is touched.
+- A crossing starts when the per-sample QP has taken the azimuth to the edge of its region (the bound is
   active: it would turn further into the zone) and the force the QP prices (its multipliers lambda of the
   force rows) would be given markedly better elsewhere: with v(a) = lambda' b(a) (how much the thruster's
   thrust helps pointing at a; its best direction is argmax v, reached the nearer way round), the allowed
-  angle nearest the best direction gains more than CROSS_GAIN of max v over the edge. (v is what
+  angle nearest the best direction gains more than CROSS_GAIN of max v over the edge (each weighted by
+  the thrust its region allows, as a fraction of u_max). (v is what
   reposition_idle uses for idle azimuths, which it turns to the edge; one rule for both.) Waiting for the
   edge keeps a transient's prices from starting a crossing the settled allocation does not want.
 - The crossing turns the azimuth at its rate limit, pinned (the QP allocates the others and the thrust),
@@ -24,12 +29,12 @@ union of closed pieces (vessel.zone_layout), and the feasible set of (u, alpha) 
   the thrust cannot come down to it within its rate limit this sample, the azimuth waits at the zone's
   edge while the thrust ramps down at its limit. So no output ever points into a zone with more thrust.
 - A crossing, once started, runs to its end (no reversal inside a zone); faults suspend it (a faulted
-  azimuth holds). An azimuth found inside a zone while not crossing (a state set from outside) leaves it
-  by the nearer edge.
-- The global configuration search (configuration.py) solves each start inside the allowed piece it
-  starts in, so its targets lie in allowed pieces and the search covers the pieces through its starts. A
-  migration takes the cheaper way to its target by the rules above (inside the piece, or through a zone
-  when that is shorter, or to another piece); a way through a zone is a crossing, started by the
+  azimuth holds). An azimuth found inside a zone that allows no thrust while not crossing (a state set
+  from outside) leaves it by the nearer edge.
+- The global configuration search (configuration.py) solves each start inside the region it starts in,
+  so its targets lie in regions and the search covers the regions through its starts. A
+  migration takes the cheaper way to its target by the rules above (inside the region, or through a zone
+  when that is shorter, or to another region); a way through a zone is a crossing, started by the
   migration and counted as the command's one crossing.
 """
 
@@ -41,7 +46,7 @@ from dataclasses import dataclass
 from .vessel import TWO_PI, Thruster, zone_layout
 
 CROSS_GAIN = 0.25  # a crossing must gain this fraction of max v (see the module docstring)
-EDGE = 1e-6  # rad: an azimuth this close to its piece's end is at the zone's edge
+EDGE = 1e-6  # rad: an azimuth this close to its region's end is at the zone's edge
 _TURNS = (-TWO_PI, 0.0, TWO_PI)
 
 
@@ -50,31 +55,40 @@ class Crossing:
     """A forbidden-zone crossing in progress: which way the azimuth turns and where it ends."""
 
     direction: int  # +1: increasing angle, -1: decreasing
-    target: float  # rad, where it ends (an edge of an allowed piece), in the azimuth's own frame
+    target: float  # rad, where it ends (in a region), in the azimuth's own frame
 
 
 class ZoneMap:
-    """One azimuth's pieces and zones, with the geometry the allocator needs each sample."""
+    """One azimuth's regions and zones, with the geometry the allocator needs each sample."""
 
     def __init__(self, t: Thruster) -> None:
-        self.pieces, self.zones = zone_layout(t)
+        pieces, self.zones = zone_layout(t)
+        # Where the azimuth may rest (module docstring): (lo, hi, thrust level; inf: any), pieces first.
+        self.regions = [(lo, hi, math.inf) for lo, hi in pieces] + [z for z in self.zones if z[2] > 0.0]
+        self._obstacles = [z for z in self.zones if z[2] <= 0.0]  # zones that are only crossed
         self.full = t.full_circle
         self.x, self.y = t.x, t.y
+        self.u_max = t.u_max
 
     def _turns(self) -> tuple[float, ...]:
         return _TURNS if self.full else (0.0,)
 
-    def piece_at(self, a: float) -> tuple[float, float] | None:
-        """The allowed piece containing a, shifted by whole turns into a's frame; None inside a zone."""
-        for lo, hi in self.pieces:
+    def region_at(self, a: float) -> tuple[float, float, float] | None:
+        """The region (lo, hi, thrust level) holding a, shifted by whole turns into a's frame; None inside a
+        zone that allows no thrust."""
+        for lo, hi, lv in self.regions:
             if lo <= a <= hi:
-                return lo, hi
+                return lo, hi, lv
         if self.full:
             for turn in (-TWO_PI, TWO_PI):
-                for lo, hi in self.pieces:
+                for lo, hi, lv in self.regions:
                     if lo <= a + turn <= hi:
-                        return lo - turn, hi - turn
+                        return lo - turn, hi - turn, lv
         return None
+
+    def _capacity(self, level: float) -> float:
+        """The share of u_max a region's level allows."""
+        return min(level, self.u_max) / self.u_max if self.u_max > 0.0 else 0.0
 
     def level_on_arc(self, a0: float, a1: float) -> float:
         """The lowest allowed thrust of the zones whose interior the arc between a0 and a1 touches (inf: none)."""
@@ -108,15 +122,15 @@ class ZoneMap:
                 total += max(0.0, min(hi + turn, hi_arc) - max(lo + turn, lo_arc))
         return total
 
-    def plan(self, a: float, lam: list[float], here: tuple[float, float] | None = None) -> Crossing | None:
+    def plan(self, a: float, lam: list[float], here: tuple[float, float, float] | None = None) -> Crossing | None:
         """A crossing to start at azimuth a under the force prices lam, or None (module docstring). `here`:
-        piece_at(a) when the caller has it."""
+        region_at(a) when the caller has it."""
         if here is None:
-            here = self.piece_at(a)
+            here = self.region_at(a)
         if here is not None and here[0] + EDGE < a < here[1] - EDGE:
             return None  # not at an edge (below): the cheap, common case
         if here is None:
-            # Inside a zone while not crossing (a state set from outside): leave it by the nearer edge.
+            # Inside a zone that allows no thrust (a state set from outside): leave it by the nearer edge.
             up, down = self.first_exit(a, +1), self.first_exit(a, -1)
             return Crossing(+1, up) if up - a <= a - down else Crossing(-1, down)
         l0, l1, l2 = lam
@@ -125,34 +139,37 @@ class ZoneMap:
         if not r > 0.0:
             return None
         best = math.atan2(d, c)
-        # Where the per-sample QP can take it: toward the best direction the nearer way, up to the piece's edge.
+        # Where the per-sample QP can take it: toward the best direction the nearer way, up to the region's edge.
         toward = a + math.remainder(best - a, TWO_PI)
         local = min(max(toward, here[0]), here[1])
         if local == toward or abs(a - local) > EDGE:
-            # The best direction is reachable without leaving the piece, or the azimuth is not yet at the
+            # The best direction is reachable without leaving the region, or the azimuth is not yet at the
             # edge the QP pushes it to: the per-sample QP is still on its way (and lambda with it).
             return None
         target = self.nearest_allowed(best)
-        gain = c * math.cos(target) + d * math.sin(target) - (c * math.cos(local) + d * math.sin(local))
+        there = self.region_at(target)
+        cap = self._capacity(there[2]) if there is not None else 0.0
+        gain = (cap * (c * math.cos(target) + d * math.sin(target))
+                - self._capacity(here[2]) * (c * math.cos(local) + d * math.sin(local)))
         if gain < CROSS_GAIN * r:
             return None
         return self.route(a, target)
 
     def through_zone(self, a: float, way: Crossing) -> bool:
         """Whether the way from a touches a zone's interior; an end within EDGE of a zone's edge does not count
-        (an azimuth at its piece's edge is allowed, and rounding must not make it a crossing)."""
+        (an azimuth at its region's edge is allowed, and rounding must not make it a crossing)."""
         d = way.direction
         if (way.target - a) * d <= 2.0 * EDGE:
             return False
         return self.level_on_arc(a + d * EDGE, way.target - d * EDGE) < math.inf
 
     def first_exit(self, a: float, direction: int) -> float:
-        """The first allowed angle from a (inside a zone) in `direction`."""
+        """The first angle of a region from a (inside a zone that allows no thrust) in `direction`."""
         p = a
-        for _ in range(len(self.zones) * 3 + 1):
+        for _ in range(len(self._obstacles) * 3 + 1):
             moved = False
             for turn in self._turns():
-                for lo, hi, _ in self.zones:
+                for lo, hi, _ in self._obstacles:
                     lo, hi = lo + turn, hi + turn
                     if lo < p < hi:
                         p = hi if direction > 0 else lo
@@ -162,10 +179,10 @@ class ZoneMap:
         return p
 
     def nearest_allowed(self, angle: float) -> float:
-        """The allowed angle nearest `angle` (circular distance on a full circle)."""
+        """The angle of a region nearest `angle` (circular distance on a full circle)."""
         best, dist = angle, math.inf
         for turn in self._turns():
-            for lo, hi in self.pieces:
+            for lo, hi, _ in self.regions:
                 p = min(max(angle + turn, lo), hi)
                 dd = abs(p - angle - turn)
                 if dd < dist:
