@@ -23,7 +23,7 @@ from .effectiveness import Linearisation
 from .qp import DEFAULT_BACKEND, QPProblem, make_backend
 from .sqp import SampleBounds, SqpStep, thruster_power
 from .vessel import TWO_PI, Vessel, Weights, wrap_angle
-from .zones import Crossing, zone_maps
+from .zones import EDGE, Crossing, zone_maps
 
 # A new forbidden-zone crossing of the same thruster needs the command to have changed by this fraction of
 # tau_bound on some axis since its last one began (see _zone_bounds).
@@ -464,10 +464,12 @@ class Allocator:
             if zm is not None:
                 goal: float | None = None
                 if self._crossing[i] is None:
-                    # The cheaper way (zones.py): inside the region, or through a zone when that is shorter.
+                    # The cheaper way (zones.py): inside the region when it holds the target that way round
+                    # (to rounding), else a crossing (through a zone, or into another region).
                     way = zm.route(a, target)
-                    if zm.region_at(a) is not None and not zm.through_zone(a, way):
-                        goal = way.target
+                    region = zm.region_at(a)
+                    if region is not None and region[0] - EDGE <= way.target <= region[1] + EDGE:
+                        goal = min(max(way.target, region[0]), region[1])
                     else:
                         self._crossing[i] = way
                         self._cross_tau[i] = list(tau)  # the command's one crossing

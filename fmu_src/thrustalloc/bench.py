@@ -207,7 +207,7 @@ def bench_search(vessel: Vessel, tau: Array) -> dict[str, Any]:
     plain = np.asarray(_timed(Allocator(vessel, global_search=False), tau)[len(tau) // 10 :])
     searched = np.asarray(_timed(Allocator(vessel), tau)[len(tau) // 10 :])
     # One command held: every round of the search runs, then it rests.
-    hold = np.repeat(tau[len(tau) // 2][None, :], search_samples(vessel.sample_time) + 50, axis=0)
+    hold = np.repeat(tau[len(tau) // 2][None, :], search_samples(vessel) + 50, axis=0)
     one = float(np.sum(_timed(Allocator(vessel), hold)) - np.sum(_timed(Allocator(vessel, global_search=False), hold)))
     return {
         "step_median_us": float(np.median(plain)) * 1e6, "step_p99_us": float(np.percentile(plain, 99)) * 1e6,

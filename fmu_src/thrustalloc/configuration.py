@@ -11,7 +11,10 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   decreases the static criterion). Starts: the current configuration (where the allocator is heading),
   the extended pseudo-inverse (each azimuth a free 2-D force, least-norm forces giving the command), and
   quasi-random configurations (a Halton sequence over the
-  sectors, continued from search to search, so repeated searches look elsewhere).
+  sectors, continued from search to search, so repeated searches look elsewhere), and in the first round
+  of a command one "flip" per zoned azimuth: the current configuration with that azimuth on the far side
+  of its nearest zone (a better combination of regions is often one flip away, and with six zoned
+  azimuths random starts meet a given combination rarely).
 - The search runs ITERATIONS_PER_SECOND local iterations per second of allocation time, at most
   MAX_ITERATIONS_PER_SAMPLE in one sample (bounded time per sample, its cost measured separately in the
   benchmark): 4 a sample at 10 Hz, one every 2.5 samples at 100 Hz, so a fast allocator (a 100 Hz
@@ -66,9 +69,11 @@ def iterations_per_sample(dt: float) -> float:
     return min(float(MAX_ITERATIONS_PER_SAMPLE), ITERATIONS_PER_SECOND * dt)
 
 
-def search_samples(sample_time: float) -> int:
-    """The most samples the search can take for one command (every round, every start at its limit)."""
-    return math.ceil(ROUNDS * (2 + RANDOM_STARTS) * LOCAL_ITERATIONS / iterations_per_sample(sample_time))
+def search_samples(vessel: Vessel) -> int:
+    """The most samples the search can take for one command on this vessel (every round, every start at its
+    limit, the zone flips of the first round included)."""
+    starts = ROUNDS * (2 + RANDOM_STARTS) + sum(bool(t.forbidden_zones) for t in vessel.thrusters)
+    return math.ceil(starts * LOCAL_ITERATIONS / iterations_per_sample(vessel.sample_time))
 
 
 def halton(index: int, base: int) -> float:
@@ -155,6 +160,7 @@ class ConfigurationSearch:
         self._tau_scale = (0.02 * vessel.tau_bound).tolist()
         self.any_azimuth = any(self._azimuth)
         self._zones = zone_maps(vessel.thrusters)  # each start stays in the region it starts in
+        self._flips = [i for i, t in enumerate(vessel.thrusters) if t.forbidden_zones]  # a flip start each
         self.iterations_run = 0  # local iterations this object has run, ever: for tests and benchmarks
 
     def set_weights(self, weights: Weights) -> None:
@@ -262,7 +268,7 @@ class ConfigurationSearch:
         nxt = s.start + 1
         if nxt == 1 and s.rounds > 0:
             nxt = 2  # the force direction once per command
-        if nxt < 2 + RANDOM_STARTS:
+        if nxt < 2 + RANDOM_STARTS + (len(self._flips) if s.rounds == 0 else 0):
             self._start(s, nxt, z_now, [0.0, 0.0, 0.0])
             return
         # The round is complete. Where the allocator is now counts too: should it be held short of the
@@ -274,13 +280,19 @@ class ConfigurationSearch:
             s.target = s.best_z[m:]
 
     def _start(self, s: SearchState, index: int, z_now: list[float], lam: list[float]) -> None:
-        """Set up start `index`: 0 the current configuration, 1 the commanded force's direction, then Halton."""
+        """Set up start `index`: 0 the current configuration, 1 the commanded force's direction, then Halton,
+        then (first round) the zone flips."""
         m = self._m
         assert s.tau is not None
         alpha = list(z_now[m:])
         u = list(z_now[:m])
         if index == 1:
             u, alpha = self._pseudo_inverse_start(s.tau, self._healthy(s), alpha)
+        elif index >= 2 + RANDOM_STARTS:
+            i = self._flips[index - 2 - RANDOM_STARTS]
+            zm = self._zones[i] if self._zones is not None else None
+            if zm is not None:
+                alpha[i] = zm.across(alpha[i])
         elif index >= 2:
             n = s.searches * RANDOM_STARTS + (index - 2) + 1
             for i in range(m):

@@ -443,7 +443,7 @@ def sample_limit(vessel: Vessel) -> int:
     rates = vessel.azimuth_rate_max[vessel.azimuth_rate_max > 0]
     turn = 2.0 * math.pi / float(rates.min()) if rates.size else 0.0
     settle = math.ceil((turn + EXTRA_TIME) / vessel.sample_time)
-    return min(MAX_SAMPLES, settle + search_samples(vessel.sample_time))
+    return min(MAX_SAMPLES, settle + search_samples(vessel))
 
 
 def run_allocator(allocator: Allocator, tau: Array, faults: BoolArray | None, limit: int) -> RunResult:
@@ -472,7 +472,7 @@ def run_allocator(allocator: Allocator, tau: Array, faults: BoolArray | None, li
         tail.append(z)
         z_prev = z
         # Ended: still, and the allocator's global search has had all its time (it may still move it).
-        if still >= SETTLE_WINDOW and n >= search_samples(v.sample_time):
+        if still >= SETTLE_WINDOW and n >= search_samples(v):
             break
     converged = still >= SETTLE_WINDOW
     final = allocator.state

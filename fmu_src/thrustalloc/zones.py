@@ -64,7 +64,8 @@ class ZoneMap:
     def __init__(self, t: Thruster) -> None:
         pieces, self.zones = zone_layout(t)
         # Where the azimuth may rest (module docstring): (lo, hi, thrust level; inf: any), pieces first.
-        self.regions = [(lo, hi, math.inf) for lo, hi in pieces] + [z for z in self.zones if z[2] > 0.0]
+        self._pieces = [(lo, hi, math.inf) for lo, hi in pieces]
+        self.regions = self._pieces + [z for z in self.zones if z[2] > 0.0]
         self._obstacles = [z for z in self.zones if z[2] <= 0.0]  # zones that are only crossed
         self.full = t.full_circle
         self.x, self.y = t.x, t.y
@@ -76,12 +77,14 @@ class ZoneMap:
     def region_at(self, a: float) -> tuple[float, float, float] | None:
         """The region (lo, hi, thrust level) holding a, shifted by whole turns into a's frame; None inside a
         zone that allows no thrust."""
-        for lo, hi, lv in self.regions:
+        for lo, hi, lv in self._pieces:
             if lo <= a <= hi:
                 return lo, hi, lv
-        if self.full:
-            for turn in (-TWO_PI, TWO_PI):
-                for lo, hi, lv in self.regions:
+        turns = (0.0, -TWO_PI, TWO_PI) if self.full else (0.0,)
+        # Pieces in every turn before zones: an edge a piece shares with a zone is the piece's.
+        for group in (self._pieces, self.regions[len(self._pieces):]):
+            for turn in turns:
+                for lo, hi, lv in group:
                     if lo <= a + turn <= hi:
                         return lo - turn, hi - turn, lv
         return None
@@ -155,13 +158,21 @@ class ZoneMap:
             return None
         return self.route(a, target)
 
-    def through_zone(self, a: float, way: Crossing) -> bool:
-        """Whether the way from a touches a zone's interior; an end within EDGE of a zone's edge does not count
-        (an azimuth at its region's edge is allowed, and rounding must not make it a crossing)."""
-        d = way.direction
-        if (way.target - a) * d <= 2.0 * EDGE:
-            return False
-        return self.level_on_arc(a + d * EDGE, way.target - d * EDGE) < math.inf
+    def across(self, a: float) -> float:
+        """The far edge of the zone nearest to a: the azimuth on the other side of it (for a search start)."""
+        best, far = math.inf, a
+        for turn in self._turns():
+            for lo, hi, _ in self.zones:
+                lo, hi = lo + turn, hi + turn
+                if a <= lo:
+                    dist, edge = lo - a, hi
+                elif a >= hi:
+                    dist, edge = a - hi, lo
+                else:  # inside: out by the farther edge, the other side from the nearer one
+                    dist, edge = 0.0, lo if hi - a <= a - lo else hi
+                if dist < best:
+                    best, far = dist, edge
+        return far
 
     def first_exit(self, a: float, direction: int) -> float:
         """The first angle of a region from a (inside a zone that allows no thrust) in `direction`."""
