@@ -135,6 +135,24 @@ def sweep(vessel: Vessel, sc: Scenario) -> list[dict[str, Any]]:
 # --- figures -------------------------------------------------------------------------------------------
 
 
+class FigureDir:
+    """Where a tool's figures go: each saved with a tight layout at 110 dpi and closed; their paths kept."""
+
+    def __init__(self, out: Path) -> None:
+        self.out = out
+        self.paths: list[Path] = []
+
+    def save(self, fig: Any, name: str) -> None:
+        """Save `fig` as out/name and close it."""
+        import matplotlib.pyplot as plt
+
+        fig.tight_layout()
+        path = self.out / name
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        self.paths.append(path)
+
+
 def figures(out: Path, vessel: Vessel, tau_cmd: Array, with_sa: Result, without: Result) -> list[Path]:
     """Draw the reproduction's figures into `out` (runs with and without singularity avoidance); their paths."""
     import matplotlib
@@ -143,14 +161,8 @@ def figures(out: Path, vessel: Vessel, tau_cmd: Array, with_sa: Result, without:
     import matplotlib.pyplot as plt
 
     t = with_sa["time"]
-    paths = []
-
-    def save(fig: Any, name: str) -> None:
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+    figs = FigureDir(out)
+    save = figs.save
 
     fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
     for j, (ax, label, unit, sc) in enumerate(
@@ -195,7 +207,7 @@ def figures(out: Path, vessel: Vessel, tau_cmd: Array, with_sa: Result, without:
     ax.legend(loc="best", fontsize=8)
     ax.set_title("Fig. 5: total power consumption")
     save(fig, "fig5_power.png")
-    return paths
+    return figs.paths
 
 
 # --- summary -------------------------------------------------------------------------------------------

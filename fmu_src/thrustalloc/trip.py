@@ -25,6 +25,7 @@ from numpy.typing import NDArray
 from .allocator import Status
 from .harness import run_fmu, run_library
 from .models import model_path, read_toml
+from .paper import FigureDir
 from .vessel import TWO_PI, Fields, Vessel, VesselError, load_vessel, vessel_path
 
 Array = NDArray[np.float64]
@@ -166,14 +167,8 @@ def figures(out: Path, vessel: Vessel, tau: Array, pa: Array, trip: float, with_
     import matplotlib.pyplot as plt
 
     t = with_trip["time"]
-    paths: list[Path] = []
-
-    def save(fig: Any, name: str) -> None:
-        fig.tight_layout()
-        path = out / name
-        fig.savefig(path, dpi=110)
-        plt.close(fig)
-        paths.append(path)
+    figs = FigureDir(out)
+    save = figs.save
 
     def mark(ax: Any) -> None:
         ax.axvline(trip, color="0.4", lw=0.8, ls=":")
@@ -239,7 +234,7 @@ def figures(out: Path, vessel: Vessel, tau: Array, pa: Array, trip: float, with_
     axes[-1, 1].set_xlabel("time [s] (shaded: forbidden zones)")
     fig.suptitle("Thrust and azimuth per thruster")
     save(fig, "trip_thrusters.png")
-    return paths
+    return figs.paths
 
 
 # --- summary -------------------------------------------------------------------------------------------
