@@ -567,12 +567,37 @@ def test_zoned_vessels_end_at_the_global_optimum_from_any_start(v: Vessel, seed:
     ("psv_2azi_2tunnel", "intact", 6),  # 5.7 % above when the search ignored the zones
     ("drillship_6azi", "intact", 0),  # 184 %
     ("drillship_6azi", "fault", 10),  # the target at a piece's edge: rounding made it a crossing, forever
+    ("drillship_6azi", "fault", 39),  # at an edge shared with a zone that allows thrust: MIGRATING for ever
 ])
 def test_library_vessels_with_zones_reach_the_global_optimum(name: str, scenario: str, index: int) -> None:
     """Cases of the optimality study (seed 0) that ended far above the reference or never settled."""
     r = evaluate_case(load_vessel(name), scenario, index, 0)
     assert r.converged and not r.cycling
     assert r.gap <= 0.01, r.gap
+
+
+@pytest.mark.parametrize("full_circle", [True, False])
+def test_an_edge_a_piece_shares_with_a_zone_is_the_piece_s_in_every_turn(full_circle: bool) -> None:
+    """An azimuth at an edge between an allowed piece and a zone that allows some thrust rests in the piece
+    (any thrust), whichever turn of the circle the angle is written in; inside the zone, its level."""
+    from thrustalloc.zones import ZoneMap
+
+    zone = {"from_deg": -105.0, "to_deg": -75.0, "u_allowed_N": 2e4}
+    az = _azimuth("az", -30.0, 0.0, 1e5, forbidden_zone=[zone], alpha_init_deg=0.0)
+    if not full_circle:
+        del az["full_circle"]
+        az.update(alpha_min_deg=-170.0, alpha_max_deg=170.0)
+    d = paper_dict()
+    d["thruster"] = [az, _tunnel("bow", 30.0, -3e4, 3e4)]
+    zm = ZoneMap(make_vessel(d).thrusters[0])
+    lo, hi, _ = zm.zones[0]  # the zone's edges as the allocator holds them (the piece's in some turn)
+    for edge in (lo, hi):
+        region = zm.region_at(edge)
+        assert region is not None and region[2] == math.inf, (edge, region)
+    turns = (0.0, -360.0, 360.0) if full_circle else (0.0,)
+    for turn in turns:
+        inside = zm.region_at(math.radians(-90.0 + turn))
+        assert inside is not None and inside[2] == 2e4
 
 
 def _far_side_vessel(full_circle: bool, zone: tuple[float, float], init: float) -> Vessel:
