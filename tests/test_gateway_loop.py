@@ -1,6 +1,8 @@
-"""The gateway loop in-process on python-can's `virtual` bus: tracking, watchdog, faults, bad frames,
-last-line clamp, bus loss. Real python-can frames, no kernel; the cross-process SocketCAN tests are in
-test_gateway_vcan.py."""
+"""The gateway in-process on python-can's `virtual` bus, with the library allocator: the shared gateway
+behaviour (gateway_rig.py, also run on SocketCAN by test_gateway_vcan.py) and what only an in-process rig
+can show: the last-line clamp and a failing stepper, bus loss and bus-off under the gateway, the fixed
+trigger, feedback at start-up, the authenticated mode, buses and readiness. Real python-can frames, no
+kernel."""
 
 from __future__ import annotations
 
@@ -8,12 +10,12 @@ import itertools
 import threading
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
 from pathlib import Path
 
 import can
 import numpy as np
 import pytest
+from gateway_rig import GatewayBehaviour, Rig, assert_tracks, sway_reversals
 
 from thrustalloc.vessel import Vessel, load_vessel
 from thrustalloc_gateway.bus import BusLink
@@ -28,7 +30,6 @@ from thrustalloc_gateway.simulated_nodes import (
     ThrusterSim,
     achieved_tau,
     max_rate_excess,
-    quantisation_bound,
 )
 from thrustalloc_gateway.stepper import AllocatorOutput, LibraryStepper, Stepper
 
@@ -36,38 +37,21 @@ T = 0.05
 _channels = itertools.count()
 
 
-@dataclass
-class Rig:
-    gw: Gateway
-    peer: SimulatedNodes
-    thread: threading.Thread
-    vessel: Vessel
-    last_sent: float = 0.0
+class InProcessRig(Rig):
+    """The gateway in a thread of this process: its stats are readable."""
 
-    def drive(self, tau: tuple[float, float, float], cycles: int) -> None:
-        """Play the DP controller: one tau frame per period, reading everything in between."""
-        for _ in range(cycles):
-            self.peer.send_tau(*tau)
-            self.last_sent = time.monotonic()
-            self.peer.pump(T)
+    def __init__(self, gw: Gateway, peer: SimulatedNodes, thread: threading.Thread, vessel: Vessel) -> None:
+        super().__init__(peer, vessel, T, slack=0.1, realtime=True)  # 0.1 s: a loaded CI host
+        self.gw, self.thread = gw, thread
 
-    def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> None:
-        for _ in range(max_cycles):
-            self.drive(tau, 1)
-            s = self.peer.snap
-            # not SATURATED, and the reported slack within one bit (the allocator's own threshold,
-            # 1e-3 of the vessel's range, is coarser than the DBC)
-            if not int(s.status["AllocStatus"]) & 1 and all(
-                abs(s.slack[n]) <= self.peer.codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")
-            ):
-                return
-        raise AssertionError(f"{tau} not attained in {max_cycles} cycles: {self.peer.snap.status}")
+    def rejected_by_reason(self) -> dict[str, int]:
+        return dict(self.gw.stats.rejected)
 
 
 def _start(
     stepper: Stepper | None = None, auth: tuple[Authenticator, Authenticator] | None = None,
     vessel: Vessel | None = None, **cfg: object,
-) -> Iterator[Rig]:
+) -> Iterator[InProcessRig]:
     """A gateway thread on a fresh virtual bus and a peer; `auth`: (gateway's, peer's) authenticators."""
     vessel = vessel or load_vessel()
     ch = f"gwtest{next(_channels)}"
@@ -81,7 +65,8 @@ def _start(
     bus = can.Bus(interface="virtual", channel=ch)
     th = threading.Thread(target=gw.run, daemon=True)
     th.start()
-    rig = Rig(gw, SimulatedNodes(bus, Codec.load(DEFAULT_DBC, st.m, n_buses), auth[1] if auth else None), th, vessel)
+    rig = InProcessRig(gw, SimulatedNodes(bus, Codec.load(DEFAULT_DBC, st.m, n_buses), auth[1] if auth else None), th,
+                       vessel)
     try:
         rig.peer.wait_status(2.0)
         yield rig
@@ -92,99 +77,32 @@ def _start(
 
 
 @pytest.fixture
-def rig() -> Iterator[Rig]:
+def rig() -> Iterator[InProcessRig]:
     yield from _start()
 
 
-def assert_tracks(rig: Rig, tau: tuple[float, float, float]) -> None:
-    u, a = rig.peer.thrusts_azimuths()
-    v = rig.vessel
-    assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
-    assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
-    got = achieved_tau(u, a, v.x, v.y)
-    slack_res = np.array([rig.peer.codec.slack.resolution(n) for n in ("SlackX", "SlackY", "SlackN")])
-    # + the allocator's own, + half a bit of the slack it reports
-    tol = quantisation_bound(rig.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0]) + slack_res / 2
-    assert np.all(np.abs(got - np.array(tau)) <= tol), (got, tau, tol)
+class TestInProcessGateway(GatewayBehaviour):
+    """The shared gateway behaviour (gateway_rig.py) on the in-process bus, a fresh gateway per test."""
 
 
-def test_init_is_safe_then_tracks_an_attainable_command(rig: Rig) -> None:
+def test_init_is_safe_until_the_first_command(rig: InProcessRig) -> None:
     s = rig.peer.snap
     assert s.status["State"] == GatewayState.INIT
     assert all(s.setpoints[i]["Active"] == 0 and s.setpoints[i]["Thrust"] == 0 for i in range(4))
     tau = (100000.0, 0.0, 100000.0)
     rig.drive(tau, 10)
     assert s.status["State"] == GatewayState.RUNNING and s.status["RejectedFrames"] == 0
-    assert all(s.setpoints[i]["Active"] == 1 for i in range(4))
-    assert_tracks(rig, tau)
     assert 0 < s.timing["LatencyUs"] < 50000
     assert rig.gw.stats.tau_cycles >= 8
 
 
-def test_watchdog_trips_within_its_cycles_and_recovers(rig: Rig) -> None:
-    tau = (100000.0, 0.0, -50000.0)
-    rig.drive(tau, 6)
-    _, az_before = rig.peer.thrusts_azimuths()
-    st = rig.peer.wait_status(2.0, lambda s: s["State"] == GatewayState.SAFE_TIMEOUT)
-    tripped_after = time.monotonic() - rig.last_sent
-    # 3 cycles of timeout, then at most one period (plus the grace) to the next cycle, plus slack
-    assert 3 * T <= tripped_after <= 3 * T + 1.25 * T + 0.1, tripped_after  # 0.1: a loaded CI host
-    u, az = rig.peer.thrusts_azimuths()
-    # held: where the last running cycles (3 at most after the last tau) left them
-    assert np.all(u == 0) and np.all(np.abs(az - az_before) <= 3 * T * rig.vessel.azimuth_rate_max + 1e-4)
-    assert all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(4))
-    rig.peer.pump(5 * T)
-    assert np.array_equal(rig.peer.thrusts_azimuths()[1], az)
-    assert rig.peer.snap.status["State"] == GatewayState.SAFE_TIMEOUT
-    assert st["RejectedFrames"] == 0
-    rig.peer.pump(0.3)
-    rig.drive(tau, 1)
-    assert rig.peer.snap.status["State"] == GatewayState.RUNNING
-    rig.drive(tau, 8)
-    assert_tracks(rig, tau)
-
-
-def test_fault_reconfigures(rig: Rig) -> None:
-    tau = (100000.0, 0.0, 0.0)
-    rig.drive(tau, 4)
-    rig.peer.send_feedback(0, True)
-    rig.drive(tau, 1)
-    assert rig.peer.thrusts_azimuths()[0][0] == 0
-    # the azimuths of the other three turn at 1 deg/s to take over: attained after a while
-    rig.drive_until_attained(tau, 60)
-    u, _ = rig.peer.thrusts_azimuths()
-    assert u[0] == 0 and u[1:].sum() > 90000
-    assert_tracks(rig, tau)
-    rig.peer.send_feedback(0, False)
-    rig.drive(tau, 4)
-    assert rig.peer.thrusts_azimuths()[0][0] > 0
-
-
-def test_bad_frames_rejected_and_counted_setpoints_unaffected(rig: Rig) -> None:
+def test_error_frames_are_rejected_and_counted(rig: InProcessRig) -> None:
     tau = (80000.0, 0.0, 40000.0)
     rig.drive(tau, 6)
-    before = rig.peer.snap.status["RejectedFrames"]
-    p = rig.peer
-    # would drive the vessel astern if acted on; carries the next counter, so only its defect rejects it
-    good = p.tau_frame(-300000.0, 0.0, 0.0, counter=p.tau_counter)
-    bad: list[can.Message] = []
-    bad.append(can.Message(arbitration_id=0x100, data=bytes(good.data)[:6], is_extended_id=False))
-    crc = bytearray(good.data)
-    crc[0] ^= 0x5A
-    bad.append(can.Message(arbitration_id=0x100, data=bytes(crc), is_extended_id=False))
-    bad.append(p.tau_frame(-300000.0, 0.0, 0.0, counter=(p.tau_counter - 1) & 0xF))  # repeated
-    bad.append(can.Message(arbitration_id=0x555, data=bytes(8), is_extended_id=False))
-    bad.append(can.Message(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8)))
-    for m in bad:
-        p.bus.send(m)
-        p.pump(0.005)
+    rig.peer.bus.send(can.Message(arbitration_id=0x20000080, is_error_frame=True, data=bytes(8)))
     rig.drive(tau, 3)
-    assert p.snap.status["RejectedFrames"] - before == len(bad), rig.gw.stats
-    assert p.snap.status["State"] == GatewayState.RUNNING
+    assert rig.gw.stats.rejected["error_frame"] == 1 and rig.gw.stats.bus_failures == 0
     assert_tracks(rig, tau)
-    r = rig.gw.stats.rejected
-    assert r["wrong_length"] == 1 and r["bad_checksum"] == 1 and r["repeated_counter"] == 1
-    assert r["unknown_id"] == 1 and r["error_frame"] == 1
 
 
 class _Wild:
@@ -227,7 +145,7 @@ def test_last_line_clamp_counts_and_never_sends_outside_limits() -> None:
         assert rig.gw.stats.clamp_events >= 4
 
 
-def test_bus_loss_keeps_running_and_reconnects(rig: Rig) -> None:
+def test_bus_loss_keeps_running_and_reconnects(rig: InProcessRig) -> None:
     tau = (50000.0, 0.0, 0.0)
     rig.drive(tau, 3)
     assert rig.gw.link.bus is not None
@@ -273,7 +191,7 @@ def test_feedback_timeout_faults_a_silent_thruster() -> None:
         assert u[0] == 0 and np.all(u[1:] >= 0) and u[1:].sum() > 0
 
 
-def test_bus_off_error_frame_reopens_the_bus(rig: Rig) -> None:
+def test_bus_off_error_frame_reopens_the_bus(rig: InProcessRig) -> None:
     tau = (50000.0, 0.0, 0.0)
     rig.drive(tau, 3)
     # linux/can/error.h: CAN_ERR_FLAG | CAN_ERR_BUSOFF
@@ -306,25 +224,6 @@ def test_allocator_failure_is_a_permanent_safe_state_not_a_crash() -> None:
         assert all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(4))
 
 
-def _sway_reversals(t: float) -> tuple[float, float, float]:
-    """Sway one way, then the other, every 1.5 s: the azimuths sweep their sectors at the rate limit."""
-    return (30000.0, 60000.0 if t % 3.0 < 1.5 else -60000.0, 0.0)
-
-
-@pytest.mark.parametrize("tau_rate", [5.0, 10.0, 20.0, 100.0, 1000.0])
-def test_azimuth_rate_limit_holds_in_real_time_at_any_tau_rate(tau_rate: float) -> None:
-    """Between any two setpoint frames at most 1 s apart, the azimuth changes by at most its rate limit
-    times the time between them (plus one bit), whether tau comes slower or much faster than the cycle."""
-    for rig in _start():
-        v = rig.vessel
-        frames = rig.peer.record(3.0, _sway_reversals, tau_rate)
-        res = max(sp.resolution("Azimuth") for sp in rig.peer.codec.setpoints)
-        assert len(frames) >= 4 * 3.0 * min(tau_rate, 0.8 / T)
-        assert max_rate_excess(frames, v.azimuth_rate_max) <= res + 1e-12
-        # ... and they did turn, at the limit (the bound is not met by standing still)
-        assert max_rate_excess(frames, 0.9 * v.azimuth_rate_max) > 0.0
-
-
 def _first_active(frames: list[Frame], i: int) -> Frame:
     return next(f for f in frames if f.i == i and f.active == 1)
 
@@ -337,7 +236,7 @@ def test_start_waits_for_feedback_and_starts_where_the_thrusters_are() -> None:
     for rig in _start(feedback_startup_timeout=2.0):
         assert rig.peer.snap.status["State"] == GatewayState.STARTING
         sim = ThrusterSim(start, v.azimuth_rate_max)
-        frames = rig.peer.record(2.0, _sway_reversals, 10.0, sim)
+        frames = rig.peer.record(2.0, sway_reversals, 10.0, sim)
         res = rig.peer.codec.setpoints[0].resolution("Azimuth")
         for i in range(v.m):
             held = [f for f in frames if f.i == i and f.active == 0 and f.state == GatewayState.STARTING]
@@ -355,11 +254,11 @@ def test_monitored_thruster_that_never_reported_is_not_commanded_until_it_does()
     for rig in _start(feedback_startup_timeout=0.3, feedback_timeout_cycles=3.0):
         sim = ThrusterSim(start, v.azimuth_rate_max)
         sim.silent = {3}
-        before = rig.peer.record(1.5, _sway_reversals, 20.0, sim)
+        before = rig.peer.record(1.5, sway_reversals, 20.0, sim)
         assert all(f.active == 0 for f in before if f.i == 3)
         assert any(f.active == 1 for f in before if f.i == 0)
         sim.silent = set()
-        after = rig.peer.record(1.5, _sway_reversals, 20.0, sim)
+        after = rig.peer.record(1.5, sway_reversals, 20.0, sim)
         res = rig.peer.codec.setpoints[0].resolution("Azimuth")
         first = _first_active(after, 3)
         assert abs(first.azimuth - start[3]) <= v.azimuth_rate_max[3] * T + res

@@ -1,0 +1,241 @@
+"""One gateway test rig over two transports, in the manner of python-can's back-to-back tests.
+
+`GatewayBehaviour` is what every gateway must do on any bus, written once against a `Rig` (this file
+plays the DP controller and the thrusters through SimulatedNodes). Two modules run it:
+
+- test_gateway_loop.py: the gateway in a thread on python-can's in-process `virtual` bus, the library
+  allocator, a fresh gateway per test;
+- test_gateway_vcan.py: the gateway process on SocketCAN in a real Linux kernel (vcan0 in the qemu VM),
+  running the FMU, one process for the module (the tests leave it in the safe state for the next).
+
+Each defines a `rig` fixture; the behaviour's tests run in the order written here. What only one
+transport can show (the process's signals, can-utils, an in-process stepper gone wrong) stays in its
+module.
+"""
+
+from __future__ import annotations
+
+import time
+
+import can
+import numpy as np
+
+from thrustalloc.vessel import Vessel
+from thrustalloc_gateway.dbc import GatewayState
+from thrustalloc_gateway.simulated_nodes import SimulatedNodes, achieved_tau, max_rate_excess, quantisation_bound
+
+SATURATED = 1  # thrustalloc.allocator.Status.SATURATED: the command is not attained
+SLACKS = ("SlackX", "SlackY", "SlackN")
+
+
+class Rig:
+    """A running gateway and the nodes around it.
+
+    slack: scheduling slack [s] on top of the gateway's own timing (a loaded host, the emulated VM).
+    realtime: cycles come on time, so rate-limited motion reaches its limit in real time (not in the
+    emulated VM, where the gateway runs late and turns the azimuths slower than the limit: correct, and
+    not what the shared tests measure there).
+    """
+
+    def __init__(self, peer: SimulatedNodes, vessel: Vessel, sample_time: float, slack: float, realtime: bool) -> None:
+        self.peer, self.vessel, self.T, self.slack, self.realtime = peer, vessel, sample_time, slack, realtime
+        self.last_sent = 0.0
+
+    def rejected_by_reason(self) -> dict[str, int] | None:
+        """The gateway's rejection counts by reason, where the rig can see inside the gateway (else None)."""
+        return None
+
+    # --- driving --------------------------------------------------------------------------------------
+    def drive(self, tau: tuple[float, float, float], cycles: int) -> None:
+        """Play the DP controller: one tau frame per period, reading everything in between."""
+        for _ in range(cycles):
+            self.peer.send_tau(*tau)
+            self.last_sent = time.monotonic()
+            self.peer.pump(self.T)
+
+    def drive_until_running(self, tau: tuple[float, float, float], max_cycles: int) -> None:
+        """Drive until the gateway reports RUNNING (the first allocation steps, the FMU's first global
+        search among them, take far longer under the VM's emulated CPU)."""
+        for _ in range(max_cycles):
+            self.drive(tau, 1)
+            if self.peer.snap.status.get("State") == GatewayState.RUNNING:
+                return
+        raise AssertionError(f"not RUNNING within {max_cycles} cycles: {self.peer.snap.status}")
+
+    def drive_until_attained(self, tau: tuple[float, float, float], max_cycles: int) -> int:
+        """Drive until the command is attained (azimuths turn at 1 deg/s, so after a reconfiguration that
+        takes a while); every running cycle's setpoints must be consistent on the way."""
+        for k in range(max_cycles):
+            self.drive(tau, 1)
+            if self.peer.snap.status.get("State") != GatewayState.RUNNING:
+                # Under the VM's emulated CPU a reconfiguration's first steps can outlast the tau timeout:
+                # a safe-state cycle, which the watchdog test covers.
+                continue
+            assert_tracks(self, tau, attainable=False)
+            if attained(self):
+                return k + 1
+        raise AssertionError(f"tau {tau} not attained within {max_cycles} cycles: {self.peer.snap.status}")
+
+    def to_safe(self) -> None:
+        """Wait for the watchdog's safe state (the next test starts from there)."""
+        self.peer.wait_status(3 * self.T + 2 + 4 * self.slack, lambda s: s["State"] == GatewayState.SAFE_TIMEOUT)
+
+    def settled_rejections(self, tau: tuple[float, float, float], max_cycles: int = 20) -> float:
+        """RejectedFrames once two status frames in a row agree while driven (a status frame can be a cycle
+        behind the frames the gateway has already counted)."""
+        last = self.peer.snap.status["RejectedFrames"]
+        for _ in range(max_cycles):
+            self.drive(tau, 1)
+            now = self.peer.snap.status["RejectedFrames"]
+            if now == last:
+                return now
+            last = now
+        raise AssertionError(f"RejectedFrames still changing after {max_cycles} cycles: {self.peer.snap.status}")
+
+
+def assert_tracks(rig: Rig, tau: tuple[float, float, float], attainable: bool = True) -> None:
+    """The setpoints, decoded, are within every limit and produce B(alpha) u = tau - slack (the slack as
+    the gateway reports it) within the DBC's quantisation; when the command is attainable, = tau itself."""
+    s = rig.peer.snap
+    u, a = rig.peer.thrusts_azimuths()
+    v = rig.vessel
+    assert np.all(u >= v.u_min) and np.all(u <= v.u_max)
+    assert np.all(a >= v.alpha_min) and np.all(a <= v.alpha_max)
+    got = achieved_tau(u, a, v.x, v.y)
+    tol = quantisation_bound(rig.peer.codec, u, v.x, v.y) + np.array([2.0, 2.0, 20.0])  # + the allocator's own
+    slack = np.array([s.slack[n] for n in SLACKS])
+    slack_res = np.array([rig.peer.codec.slack.resolution(n) for n in SLACKS])
+    assert np.all(np.abs(got + slack - np.array(tau)) <= tol + slack_res / 2), (got, slack, tau, tol)
+    if attainable:
+        assert not int(s.status["AllocStatus"]) & SATURATED, s.status
+        assert np.all(np.abs(got - np.array(tau)) <= tol + slack_res / 2), (got, tau, tol)
+
+
+def attained(rig: Rig) -> bool:
+    """The reported slack is within one bit on every axis (the allocator's own "not saturated" allows
+    1e-3 of the vessel's force range, 400 N here, which is coarser than the DBC)."""
+    s = rig.peer.snap
+    return not int(s.status["AllocStatus"]) & SATURATED and all(
+        abs(s.slack[n]) <= rig.peer.codec.slack.resolution(n) for n in SLACKS
+    )
+
+
+def sway_reversals(t: float) -> tuple[float, float, float]:
+    """Sway one way, then the other, every 1.5 s: the azimuths sweep their sectors at the rate limit."""
+    return (30000.0, 60000.0 if t % 3.0 < 1.5 else -60000.0, 0.0)
+
+
+class GatewayBehaviour:
+    """The behaviour every transport must show (module docstring); subclasses provide the `rig` fixture."""
+
+    def test_setpoints_match_an_attainable_command(self, rig: Rig) -> None:
+        tau = (100000.0, 0.0, 100000.0)
+        rig.drive_until_running(tau, 300)
+        rig.drive(tau, 12)
+        assert attained(rig)
+        s = rig.peer.snap
+        assert s.status["State"] == GatewayState.RUNNING, s.status
+        assert s.status["RejectedFrames"] == 0 and s.bad_crc == 0
+        assert all(s.setpoints[i]["Active"] == 1 for i in range(rig.vessel.m))
+        assert_tracks(rig, tau)
+        rig.to_safe()
+
+    def test_watchdog_trips_within_its_cycles_and_recovers(self, rig: Rig) -> None:
+        tau = (100000.0, 0.0, -50000.0)
+        rig.drive_until_running(tau, 300)
+        rig.drive(tau, 6)
+        _, az_before = rig.peer.thrusts_azimuths()
+        rig.to_safe()
+        tripped_after = time.monotonic() - rig.last_sent
+        # 3 cycles of timeout, then at most one period (plus the grace) to the next cycle, plus slack
+        assert 3 * rig.T <= tripped_after <= 3 * rig.T + 1.25 * rig.T + rig.slack, tripped_after
+        u, az = rig.peer.thrusts_azimuths()
+        assert np.all(u == 0) and all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(rig.vessel.m))
+        # held where the last running cycles left them (they ran at most until the trip)
+        assert np.all(np.abs(az - az_before) <= (tripped_after + rig.T) * rig.vessel.azimuth_rate_max + 1e-4)
+        rig.peer.pump(3 * rig.T)
+        assert np.array_equal(rig.peer.thrusts_azimuths()[1], az), "azimuth not held in the safe state"
+        assert rig.peer.snap.status["State"] == GatewayState.SAFE_TIMEOUT
+        rig.drive(tau, 2)
+        assert rig.peer.snap.status["State"] == GatewayState.RUNNING
+        rig.drive(tau, 8)
+        assert_tracks(rig, tau)
+        rig.to_safe()
+
+    def test_fault_reconfigures(self, rig: Rig) -> None:
+        tau = (100000.0, 0.0, 0.0)
+        rig.drive_until_running(tau, 300)
+        rig.drive(tau, 4)
+        rig.peer.send_feedback(0, True)
+        rig.drive(tau, 1)
+        assert rig.peer.thrusts_azimuths()[0][0] == 0  # at once
+        # the azimuths of the other three turn at 1 deg/s to take over: attained after a while
+        rig.drive_until_attained(tau, 60)
+        u, _ = rig.peer.thrusts_azimuths()
+        assert u[0] == 0 and u[1:].sum() >= 90000
+        assert_tracks(rig, tau)
+        rig.peer.send_feedback(0, False)
+        rig.drive(tau, 3)
+        assert rig.peer.thrusts_azimuths()[0][0] > 0
+        rig.drive_until_attained(tau, 60)
+        assert_tracks(rig, tau)
+        rig.to_safe()
+
+    def test_azimuth_rate_limit_holds_in_real_time_at_any_tau_rate(self, rig: Rig) -> None:
+        """Between any two setpoint frames at most 1 s apart the azimuth changes by at most its rate limit
+        times the time between them (+ one bit), for tau at 5 to 1000 Hz, slower or much faster than the
+        cycle (it was 1.33x the limit for tau faster than ~13 Hz)."""
+        v = rig.vessel
+        res = max(sp.resolution("Azimuth") for sp in rig.peer.codec.setpoints)
+        rig.drive_until_running(sway_reversals(0.0), 200)
+        turned = []
+        try:
+            for rate in (5.0, 10.0, 20.0, 100.0, 1000.0):
+                frames = [f for f in rig.peer.record(3.0, sway_reversals, rate) if f.active]
+                excess = max_rate_excess(frames, v.azimuth_rate_max)
+                print(f"tau at {rate:g} Hz: {len(frames)} setpoints, worst excess over the rate limit {excess:.2e} rad")
+                assert excess <= res + 1e-12
+                if rig.realtime:
+                    # every cycle came, and the azimuths turned at the limit (not met by standing still)
+                    assert len(frames) >= 4 * 3.0 * min(rate, 0.8 / rig.T)
+                    assert max_rate_excess(frames, 0.9 * v.azimuth_rate_max) > 0.0
+                else:
+                    # (a 1 kHz flood slows the emulated VM's gateway to a few cycles/s)
+                    assert len(frames) >= 4 * 3
+                turned.append(max(abs(f.azimuth - frames[0].azimuth) for f in frames if f.i == frames[0].i) > 10 * res)
+            assert sum(turned) >= 3
+        finally:
+            # The gateway reaches SAFE_TIMEOUT only once it has worked through a flood's backlog of tau frames.
+            rig.peer.wait_status(120.0, lambda s: s["State"] == GatewayState.SAFE_TIMEOUT)
+            rig.peer.pump(0.5)
+
+    def test_bad_frames_rejected_counted_and_not_acted_on(self, rig: Rig) -> None:
+        tau = (80000.0, 0.0, 40000.0)
+        rig.drive_until_running(tau, 300)
+        rig.drive(tau, 6)
+        p = rig.peer
+        before = rig.settled_rejections(tau)
+        reasons_before = dict(rig.rejected_by_reason() or {})
+        # would drive the vessel astern if acted on; carries the next counter, so only its defect rejects it
+        evil = p.tau_frame(-300000.0, 0.0, 0.0, counter=p.tau_counter)
+        crc = bytearray(evil.data)
+        crc[0] ^= 0x5A
+        bad = {
+            "wrong_length": can.Message(arbitration_id=0x100, data=bytes(evil.data)[:6], is_extended_id=False),
+            "bad_checksum": can.Message(arbitration_id=0x100, data=bytes(crc), is_extended_id=False),
+            "repeated_counter": p.tau_frame(-300000.0, 0.0, 0.0, counter=(p.tau_counter - 1) & 0xF),
+            "unknown_id": can.Message(arbitration_id=0x7A0, data=b"\x01", is_extended_id=False),
+            "wrong_format": can.Message(arbitration_id=0x100, data=bytes(evil.data), is_extended_id=True),
+        }
+        for m in bad.values():
+            p.bus.send(m)
+            p.pump(0.01)
+        rig.drive(tau, 4)
+        after = rig.settled_rejections(tau)
+        assert after - before == len(bad), (p.snap.status, rig.rejected_by_reason())
+        reasons = rig.rejected_by_reason()
+        if reasons is not None:
+            assert {k: reasons[k] - reasons_before.get(k, 0) for k in bad} == dict.fromkeys(bad, 1), reasons
+        assert p.snap.status["State"] == GatewayState.RUNNING
+        assert_tracks(rig, tau)
+        rig.to_safe()
