@@ -6,13 +6,14 @@ from __future__ import annotations
 
 import itertools
 import math
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
 from conftest import make_vessel, paper_dict, write_vessel
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from thrustalloc import cli
@@ -31,6 +32,7 @@ from thrustalloc.capability.static import (
     Case,
     SetsCache,
     Settings,
+    bus_power_limits,
     run_case,
     run_heading,
     run_study,
@@ -154,6 +156,115 @@ def test_inner_polygons_are_within_the_limits(t: Thruster, sides: int) -> None:
                     ang2 = ang + 2 * math.pi * k  # the turn of ang at or above alpha_min
                     ok = ok or ang2 <= t.alpha_max + 1e-9
             assert ok, (t, fx, fy)
+
+
+@st.composite
+def _lossy_thrusters(draw: st.DrawFn) -> Thruster:
+    """An azimuth at the origin (full circle or a sector, reversible or not) with a random thrust-loss table."""
+    u_max = draw(st.floats(1e4, 5e5))
+    rev = draw(st.sampled_from([0.0, 0.0, 0.7]))
+    n = draw(st.integers(1, 8))
+    angles = sorted(draw(st.lists(st.floats(-math.pi, math.pi - 0.01), min_size=n, max_size=n, unique=True)))
+    # Tables as they are given: points at least 0.5 deg apart (a jump of beta within 1e-300 rad is a
+    # discontinuity no polygon approximates, and no loss table has).
+    assume(all(b - a > math.radians(0.5) for a, b in zip(angles, angles[1:], strict=False)))
+    factors = draw(st.lists(st.floats(0.3, 1.0), min_size=n, max_size=n))
+    loss = tuple(zip(angles, factors, strict=True))
+    kw: dict[str, Any] = {"u_max": u_max, "u_min": -rev * u_max, "thrust_loss": loss}
+    if draw(st.booleans()):
+        a0 = draw(st.floats(-math.pi, 0.0))
+        kw.update(alpha_min=a0, alpha_max=a0 + draw(st.floats(0.5, 5.5)))
+    else:
+        kw["full_circle"] = True
+    return _thruster("azimuth", **kw)
+
+
+def _true_radius(t: Thruster, phi: float) -> float:
+    """The largest force the thruster gives in direction phi, from its limits and loss table (np.interp
+    here, not the library's LossTable)."""
+    xs = [a for a, _ in t.thrust_loss]
+    fs = [f for _, f in t.thrust_loss]
+
+    def beta(a: float) -> float:
+        return float(np.interp(a, xs, fs, period=2 * math.pi) if t.full_circle else np.interp(a, xs, fs))
+
+    best = 0.0
+    for u, a in ((t.u_max, phi), (-t.u_min, phi + math.pi)):
+        if u <= 0.0:
+            continue
+        if t.full_circle:
+            best = max(best, u * beta(a))
+            continue
+        for turn in (-2, -1, 0, 1, 2):
+            at = a + 2 * math.pi * turn
+            if t.alpha_min <= at <= t.alpha_max:
+                best = max(best, u * beta(at))
+    return best
+
+
+@settings(max_examples=60, deadline=None)
+@given(_lossy_thrusters(), st.sampled_from([8, 36, 72]), st.floats(-math.pi, math.pi))
+def test_thrust_loss_sets_are_bounded_inside_and_out(t: Thruster, sides: int, phi: float) -> None:
+    """With a loss table the force set is star-shaped: s* for a unit force in direction phi is at most the
+    true largest force there (the inner polygons are within the limits), and at least c times it (the
+    bound the capability number's refinement rests on); every piece is convex."""
+    for pts, c in thruster_pieces(t, sides):
+        assert 0.0 < c <= 1.0
+        ring = np.vstack([pts, pts[:1]])
+        d = np.diff(ring, axis=0)
+        turns = d[:-1, 0] * d[1:, 1] - d[:-1, 1] * d[1:, 0]
+        assert np.all(turns >= -1e-9 * t.u_max**2), turns  # counter-clockwise all round: convex
+    sets = ThrustSets.build([t], sides)
+    true = _true_radius(t, phi)
+    if true == 0.0:  # nothing that way (a sector, ahead only): not even a little (off its edges)
+        if max(_true_radius(t, phi - 1e-6), _true_radius(t, phi + 1e-6)) == 0.0:
+            # (HiGHS's integrality tolerance, 1e-6 on a piece's binary, lets ~1e-6 u_max through per vertex)
+            assert sets.max_scale(np.array([math.cos(phi), math.sin(phi), 0.0])) < 1e-5 * t.u_max
+        return
+    if max(abs(_true_radius(t, phi + d) - true) for d in (-1e-5, 1e-5)) > 1e-2 * true:
+        return  # at a sector's edge (within the LP's tolerance): which side holds is not the question
+    got = sets.max_scale(true * np.array([math.cos(phi), math.sin(phi), 0.0]))  # s* of the largest true force
+    assert sets.c * (1 - 1e-6) <= got <= 1 + 1e-6, (got, sets.c)
+
+
+def test_thrust_loss_lowers_capability_and_the_psv_sees_its_tables() -> None:
+    """The PSV's loss tables (stern azimuths behind the skeg) take thrust: capability with them is never
+    above the same vessel without them, and below it at some heading."""
+    v = load_vessel("psv_2azi_2tunnel")
+    hull = _hull("psv_2azi_2tunnel")
+    plain = tuple(replace(t, thrust_loss=()) for t in v.thrusters)
+    lower = 0
+    for heading in (0.0, 45.0, 90.0, 135.0, 180.0):
+        with_loss = run_heading(SetsCache(v.thrusters), hull, Case(INTACT), heading, Settings())
+        without = run_heading(SetsCache(plain), hull, Case(INTACT), heading, Settings())
+        assert with_loss.wind_speed <= without.wind_speed + 0.02
+        lower += with_loss.wind_speed < without.wind_speed - 0.05
+    assert lower >= 1
+
+
+def test_a_bus_power_limit_that_binds_lowers_capability_and_one_that_cannot_changes_nothing() -> None:
+    """The PSV's buses (3.3 MW each) cannot bind (its thrusters draw at most 2.6 MW a bus): the answer is the
+    one without buses. At 1 MW a bus (a generator trip) it binds: never above, lower where the load is large,
+    and the thrust the answer rests on draws at most 1 MW from each bus."""
+    v = load_vessel("psv_2azi_2tunnel")
+    s = Settings()
+    working = working_thrusters(v, Case(INTACT))
+    same, f = bus_power_limits(v, working)
+    assert f == 1.0 and same == working
+    tripped = replace(v, buses=tuple(replace(b, power_available=1e6) for b in v.buses))
+    scaled, f = bus_power_limits(tripped, working)
+    assert f < 1.0
+    for b in tripped.buses:  # the largest draw of the scaled thrusters, bus by bus
+        assert sum(t.k * max(t.u_max, -t.u_min) ** 1.5 for t in scaled if t.bus == b.name) <= 1e6 * (1 + 1e-9)
+
+    def run(vessel: Vessel) -> list[Any]:
+        cache = SetsCache(*bus_power_limits(vessel, working))
+        return [run_heading(cache, PSV_HULL, Case(INTACT), h, s) for h in (0.0, 45.0, 90.0, 135.0, 180.0)]
+
+    nominal, low = run(v), run(tripped)
+    assert all(a.wind_speed <= b.wind_speed + s.wind_tolerance for a, b in zip(low, nominal, strict=True))
+    assert any(a.wind_speed < b.wind_speed - 1.0 for a, b in zip(low, nominal, strict=True))
+    assert all(a.wind_speed <= a.wind_speed_upper for a in low)
 
 
 def test_must_run_thruster_is_refused() -> None:

@@ -4,10 +4,10 @@
 limiting wind speed per heading (intact, every single thruster failure, the loss of each redundancy group
 (bus) of the vessel file, and their worst-case envelope), the table as CSV and JSON, and a Markdown summary
 with the capability numbers DP capability-L1(A, B, C, D). The environment loads come from the vessel file's
-[main_data] (environment.py), the thrust limits, sectors and forbidden zones from its thrusters (not yet its
-thrust-loss tables and bus power limits: for a vessel with them the answer is optimistic by what they
-take); the static question is answered globally by linear programs over polygons that bound each
-thruster's force set from inside and outside (thrust_sets.py, static.py). Files: report.py.
+[main_data] (environment.py), the thrust limits, sectors, forbidden zones and thrust-loss tables from its
+thrusters, and the buses' available power (conservatively, as scaled thrust limits where it could bind);
+the static question is answered globally by linear programs over polygons that bound each thruster's
+force set from inside and outside (thrust_sets.py, static.py). Files: report.py.
 
 `--time-domain` adds the time-domain capability (time_domain.py): per heading and failure, the strongest
 Table 2-1 environment whose closed DP loop (a co-simulation of the vessel model and DP controller FMUs,

@@ -9,10 +9,20 @@ over inner polygons of every thruster's force set (thrust_sets.py). With c = cos
   s* >= 1 (then every thruster is within its limits: the answer is conservative). The same count with
   s* >= c is an upper bound; while the two differ, the polygon is refined (sides doubled) up to a limit;
 - the limiting wind speed is the root of s*(V) = 1 between row n and row n + 1, by a bracketing
-  (Illinois) root search to `wind_tolerance`; the root of s*(V) = c is the upper bound reported with it.
+  (Illinois) root search to `wind_tolerance`; the root of s*(V) = c is the upper bound reported with it
+  (the polygon is refined while the two are more than WIND_GAP apart: a steep thrust-loss table makes c
+  smaller than the arc step alone does).
   Within one Beaufort interval s*(V) is taken to decrease with V (the load grows with V; its direction
   turns slightly as wind, waves and current grow at different rates): the rows themselves are all checked.
 A case at a heading is an independent task (run_heading): the time-domain study can farm them out.
+
+Bus power limits (the vessel file's available power per bus): where a bus's working thrusters could draw
+more than it has (W_max = the sum of their largest powers k |u|^1.5 > P), all their thrust limits are
+scaled by f = (P / W_max)^(2/3), so no allocation of the scaled sets draws more than P (power is
+homogeneous of degree 3/2 in thrust): conservative. The unscaled sets bound the answer from above, so
+the upper-bound threshold becomes c f (bus_power_limits). At the library vessels' nominal power a bus
+limit binds on the drillship only (f = 0.998); a generator trip is a lower P (settings: not a failure
+case of the standard's).
 """
 
 from __future__ import annotations
@@ -26,6 +36,7 @@ from .environment import BEAUFORT, BOW_SECTOR_DEG, DYNAMIC_FACTOR, MAX_NUMBER, e
 from .thrust_sets import CapabilityError, ThrustSets
 
 INTACT = "intact"
+WIND_GAP = 0.05  # m/s: polygons are refined while the limiting wind speed's upper bound is further above it
 
 
 @dataclass(frozen=True)
@@ -102,6 +113,23 @@ def working_thrusters(vessel: Vessel, case: Case, thrust_factor: float = 1.0) ->
         t, u_min=t.u_min * thrust_factor, u_max=t.u_max * thrust_factor,
         forbidden_zones=tuple((a, b, level * thrust_factor) for a, b, level in t.forbidden_zones))
         for t in vessel.thrusters if t.name not in case.failed)
+
+
+def bus_power_limits(vessel: Vessel, thrusters: tuple[Thruster, ...]) -> tuple[tuple[Thruster, ...], float]:
+    """The working thrusters with their thrust limits scaled to their bus's available power where it could
+    bind (module docstring), and the smallest factor f (1: no bus limit can bind)."""
+    available = {b.name: b.power_available for b in vessel.buses}
+    factor: dict[str, float] = {}
+    for bus, p in available.items():
+        w_max = sum(max(t.k * t.u_max**1.5, t.k_rev * (-min(t.u_min, 0.0)) ** 1.5)
+                    for t in thrusters if t.bus == bus)
+        if w_max > p:
+            factor[bus] = (p / w_max) ** (2.0 / 3.0)
+    scaled = tuple(t if t.bus not in factor else replace(
+        t, u_min=t.u_min * factor[t.bus], u_max=t.u_max * factor[t.bus],
+        forbidden_zones=tuple((a, b, level * factor[t.bus]) for a, b, level in t.forbidden_zones))
+        for t in thrusters)
+    return scaled, min(factor.values(), default=1.0)
 
 
 def main_data(vessel: Vessel) -> MainData:
@@ -181,15 +209,18 @@ def _evaluate(sets: ThrustSets, hull: MainData, heading: float, settings: Settin
 
 @dataclass
 class SetsCache:
-    """Thrust sets of one set of working thrusters, built once per polygon side count."""
+    """Thrust sets of one set of working thrusters, built once per polygon side count; c_factor: the bus
+    power limits' (bus_power_limits), applied to each set's c."""
 
     thrusters: tuple[Thruster, ...]
+    c_factor: float = 1.0
     by_sides: dict[int, ThrustSets] = field(default_factory=dict)
 
     def get(self, sides: int) -> ThrustSets:
         """The thrust sets with this many polygon sides (built on first use)."""
         if sides not in self.by_sides:
-            self.by_sides[sides] = ThrustSets.build(self.thrusters, sides)
+            sets = ThrustSets.build(self.thrusters, sides)
+            self.by_sides[sides] = sets if self.c_factor == 1.0 else replace(sets, c=sets.c * self.c_factor)
         return self.by_sides[sides]
 
 
@@ -198,8 +229,11 @@ def run_heading(cache: SetsCache, hull: MainData, case: Case, heading: float, se
     sides = settings.sides
     while True:
         res = _evaluate(cache.get(sides), hull, heading, settings)
-        if res is not None:
+        if res is not None and (res.wind_speed_upper - res.wind_speed <= WIND_GAP or sides * 2 > settings.max_sides):
             break
+        if res is not None:  # decided, but the wind speed's bounds are wide (steep thrust-loss tables): refine
+            sides *= 2
+            continue
         if sides * 2 > settings.max_sides:
             # Still undecided at the finest polygon: report the conservative number and the upper one.
             res = _evaluate_forced(cache.get(sides), hull, heading, settings)
@@ -227,7 +261,7 @@ def _evaluate_forced(sets: ThrustSets, hull: MainData, heading: float, settings:
 def run_case(vessel: Vessel, case: Case, settings: Settings) -> tuple[HeadingResult, ...]:
     """Every heading of one case, in heading order."""
     hull = main_data(vessel)
-    cache = SetsCache(working_thrusters(vessel, case, settings.thrust_factor))
+    cache = SetsCache(*bus_power_limits(vessel, working_thrusters(vessel, case, settings.thrust_factor)))
     return tuple(run_heading(cache, hull, case, h, settings) for h in settings.headings)
 
 

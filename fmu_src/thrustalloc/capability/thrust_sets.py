@@ -27,6 +27,18 @@ set contains zero thrust, the attainable s form [0, s*], and:
 
 Between c and 1 the polygon decides; the caller refines it (more sides: c -> 1). A thruster that must run
 (zero thrust not admissible: u_min > 0 or u_max < 0) breaks the star shape this rests on and is refused.
+
+Thrust loss beta(alpha) (the vessel file's table, linear between its points as effectiveness.LossTable)
+scales the force an azimuth gives at alpha: its set is then the star-shaped region of radius R beta(alpha)
+over its sector, not convex in general. Its inner polygon has the origin and arc points at most `step`
+apart with every table point (and, for a reversible full circle, every angle where the ahead and the
+astern radius cross) among them, so that between two neighbours the radius is linear in the angle and
+the chord lies inside the region; the chain is split into convex fans at every reflex vertex and after
+180 deg. Between neighbours at radii r1, r2 an angle d apart, at a fraction t of the way, the region's
+radius is r1 + (r2 - r1) t and the chord's r1 r2 sin d / (r1 sin(t d) + r2 sin((1 - t) d)); with sin x <= x
+their ratio is at least (sin d / d) r1 r2 / (A B), A + B = r1 + r2, so at least (sin d / d) 4 r1 r2 /
+(r1 + r2)^2: each edge has that as its own c (second order in r2 / r1 - 1, so a loss table costs little
+refinement), and the bounds above hold with the smallest c.
 """
 
 from __future__ import annotations
@@ -39,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from ..vessel import Thruster, zone_layout
+from ..vessel import TWO_PI, Thruster, zone_layout
 
 Array = NDArray[np.float64]
 
@@ -51,10 +63,11 @@ class CapabilityError(ValueError):
 
 
 def _sector_polygon(radius: float, a0: float, a1: float, max_step: float) -> tuple[Array, float]:
-    """The origin and points on the arc a0..a1 (both ends) at most max_step apart, and the step used."""
+    """The origin and points on the arc a0..a1 (both ends) at most max_step apart, and its c = cos(step / 2)."""
     k = max(1, math.ceil((a1 - a0) / max_step - 1e-9))
     angles = a0 + (a1 - a0) * np.arange(k + 1) / k
-    return np.vstack([np.zeros((1, 2)), radius * np.column_stack([np.cos(angles), np.sin(angles)])]), (a1 - a0) / k
+    pts = np.vstack([np.zeros((1, 2)), radius * np.column_stack([np.cos(angles), np.sin(angles)])])
+    return pts, math.cos((a1 - a0) / k / 2.0)
 
 
 def _convex_sectors(radius: float, a0: float, a1: float, step: float) -> list[tuple[Array, float]]:
@@ -64,27 +77,125 @@ def _convex_sectors(radius: float, a0: float, a1: float, step: float) -> list[tu
     return [_sector_polygon(radius, a0 + width * j, a0 + width * (j + 1), step) for j in range(n_split)]
 
 
+def _beta(t: Thruster, angles: Array) -> Array:
+    """The thruster's thrust-loss factor at these azimuths (1 without a table): linear between the table's
+    points, periodic on a full circle, constant beyond the ends otherwise (as effectiveness.LossTable)."""
+    if not t.thrust_loss:
+        return np.ones_like(angles)
+    xs = np.array([a for a, _ in t.thrust_loss])
+    fs = np.array([f for _, f in t.thrust_loss])
+    return np.asarray(np.interp(angles, xs, fs, period=TWO_PI) if t.full_circle else np.interp(angles, xs, fs))
+
+
+def _loss_breaks(t: Thruster, a0: float, a1: float) -> Array:
+    """The loss table's points (in every turn on a full circle) strictly inside (a0, a1)."""
+    xs = np.array([a for a, _ in t.thrust_loss])
+    if t.full_circle:
+        turns = np.arange(math.floor((a0 - xs.max()) / TWO_PI), math.ceil((a1 - xs.min()) / TWO_PI) + 1)
+        xs = (xs[None, :] + TWO_PI * turns[:, None]).ravel()
+    return xs[(xs > a0) & (xs < a1)]
+
+
+def _distinct(angles: Array) -> Array:
+    """Sorted angles without near-duplicates (a table point on a grid point): a zero-length edge would hide
+    the turn at its vertex from the reflex test."""
+    a = np.sort(angles)
+    keep = np.concatenate([[True], np.diff(a) > 1e-9])
+    keep[-1] = True  # the end of the arc stays where it is
+    if len(a) > 1 and a[-1] - a[-2] <= 1e-9:
+        keep[-2] = False
+    return a[keep]
+
+
+def _star_pieces(angles: Array, radii: Array) -> list[tuple[Array, float]]:
+    """Convex inner polygons of the star-shaped set of these (increasing, distinct) force angles and radii,
+    each with its own c (module docstring): the chain split at reflex vertices and after 180 deg."""
+    pts = radii[:, None] * np.column_stack([np.cos(angles), np.sin(angles)])
+    r0, r1 = radii[:-1], radii[1:]
+    big = np.maximum(r0, r1)
+    d = np.diff(angles)
+    c_edge = np.sin(d) / d * 4.0 * r0 * r1 / np.maximum((r0 + r1) ** 2, 1e-300)
+    out: list[tuple[Array, float]] = []
+    start = 0
+    for j in range(1, len(angles)):
+        last = j == len(angles) - 1
+        if not last:
+            d0, d1 = pts[j] - pts[j - 1], pts[j + 1] - pts[j]
+            reflex = d0[0] * d1[1] - d0[1] * d1[0] < -1e-12 * max(float(big.max()), 1.0) ** 2
+            too_wide = angles[j + 1] - angles[start] > math.pi + 1e-12
+        if last or reflex or too_wide:
+            out.append((np.vstack([np.zeros((1, 2)), pts[start : j + 1]]), float(c_edge[start:j].min())))
+            start = j
+    return out
+
+
+def _lossy_pieces(
+    t: Thruster, regions: list[tuple[float, float, float, float]], step: float
+) -> list[tuple[Array, float]]:
+    """Pieces of a thruster with a loss table: per (a0, a1, radius, offset) region of azimuths, the star set of
+    radius radius * beta(alpha) at force angle alpha + offset."""
+    out: list[tuple[Array, float]] = []
+    for a0, a1, radius, offset in regions:
+        if radius <= 0.0:
+            continue
+        k = max(1, math.ceil((a1 - a0) / step - 1e-9))
+        angles = _distinct(np.concatenate([a0 + (a1 - a0) * np.arange(k + 1) / k, _loss_breaks(t, a0, a1)]))
+        out += _star_pieces(angles + offset, radius * _beta(t, angles))
+    return out
+
+
+def _full_circle_lossy(t: Thruster, step: float) -> list[tuple[Array, float]]:
+    """A full-circle thruster with a loss table: at force angle phi the radius is the larger of the ahead
+    thrust u_max beta(phi) and the astern one |u_min| beta(phi - pi); their crossings are vertices too."""
+    k = max(4, math.ceil(TWO_PI / step - 1e-9))
+    a0 = -math.pi
+    angles = np.concatenate([a0 + TWO_PI * np.arange(k + 1) / k, _loss_breaks(t, a0, a0 + TWO_PI)])
+    if t.u_min < 0.0:
+        angles = np.concatenate([angles, _loss_breaks(t, a0 - math.pi, a0 + math.pi) + math.pi])
+    angles = _distinct(angles)
+
+    def parts(phi: Array) -> tuple[Array, Array]:
+        return t.u_max * _beta(t, phi), -min(t.u_min, 0.0) * _beta(t, phi - math.pi)
+
+    if t.u_min < 0.0:
+        ahead, astern = parts(angles)
+        diff = ahead - astern
+        cross = np.flatnonzero(diff[:-1] * diff[1:] < 0.0)  # both linear in between: one root each
+        w = diff[cross] / (diff[cross] - diff[cross + 1])
+        angles = _distinct(np.concatenate([angles, angles[cross] + w * (angles[cross + 1] - angles[cross])]))
+    ahead, astern = parts(angles)
+    return _star_pieces(angles, np.maximum(ahead, astern))
+
+
 def thruster_pieces(t: Thruster, sides: int) -> list[tuple[Array, float]]:
-    """The convex pieces of one thruster's force set, inner polygons, each with its arc step [rad];
-    `sides` is the number of sides of the full-circle polygon (the sector polygons use the same step)."""
+    """The convex pieces of one thruster's force set, inner polygons, each with its c (the module docstring:
+    cos of half its arc step, times the radius ratio of its edges with a loss table); `sides` is the number
+    of sides of the full-circle polygon (the sector polygons use the same step)."""
     if t.u_min > 0.0 or t.u_max < 0.0:
         raise CapabilityError(f"thruster {t.name!r}: thrust [{t.u_min:g}, {t.u_max:g}] N excludes zero (must "
                               "run): the static capability analysis needs zero thrust admissible")
     step = 2.0 * math.pi / sides
     if t.kind == "fixed":
         e = np.array([math.cos(t.alpha_min), math.sin(t.alpha_min)])
-        return [(np.vstack([t.u_min * e, t.u_max * e]), 0.0)]
+        return [(np.vstack([t.u_min * e, t.u_max * e]), 1.0)]  # (no loss table: the vessel file's rule)
     if t.forbidden_zones:
         # Ahead-only by the vessel file's rules: the force set is the union of the allowed pieces' sectors
         # (radius u_max) and the zones' (radius the zone's allowed thrust), each split into convex parts.
         pieces_, zones = zone_layout(t)
         regions = [(a0, a1, t.u_max) for a0, a1 in pieces_] + [(a0, a1, lv) for a0, a1, lv in zones if lv > 0.0]
+        if t.thrust_loss:
+            return _lossy_pieces(t, [(a0, a1, radius, 0.0) for a0, a1, radius in regions], step)
         return [piece for a0, a1, radius in regions for piece in _convex_sectors(radius, a0, a1, step)]
+    if t.thrust_loss:
+        if t.full_circle:
+            return _full_circle_lossy(t, step)
+        return _lossy_pieces(t, [(t.alpha_min, t.alpha_max, t.u_max, 0.0),
+                                 (t.alpha_min, t.alpha_max, -t.u_min, math.pi)], step)
     if t.full_circle:
         r = max(-t.u_min, t.u_max)
         # Vertices at multiples of the step from ahead: ahead, abeam and astern thrust are exact.
         angles = step * np.arange(sides)
-        return [(r * np.column_stack([np.cos(angles), np.sin(angles)]), step)]
+        return [(r * np.column_stack([np.cos(angles), np.sin(angles)]), math.cos(step / 2.0))]
     # Ahead thrust in the sector, and astern thrust (reversible) in the mirrored one.
     return [piece for radius, offset in ((t.u_max, 0.0), (-t.u_min, math.pi)) if radius > 0.0
             for piece in _convex_sectors(radius, t.alpha_min + offset, t.alpha_max + offset, step)]
@@ -110,21 +221,21 @@ class ThrustSets:
         CapabilityError)."""
         if sides < 8:
             raise CapabilityError(f"polygon sides must be >= 8, got {sides}")
-        cols, ranges, owners, steps = [], [], [], [0.0]
+        cols, ranges, owners, cs = [], [], [], [1.0]
         f_scale = max([max(abs(t.u_min), abs(t.u_max)) for t in thrusters], default=1.0)
         arm = max([max(abs(t.x), abs(t.y)) for t in thrusters] + [1.0])
         start = 0
         for i, t in enumerate(thrusters):
-            for pts, step in thruster_pieces(t, sides):
+            for pts, c in thruster_pieces(t, sides):
                 fx, fy = pts[:, 0], pts[:, 1]
                 cols.append(np.array([fx / f_scale, fy / f_scale, (t.x * fy - t.y * fx) / (f_scale * arm)]))
                 ranges.append((start, start + len(pts)))
                 owners.append(i)
-                steps.append(step)
+                cs.append(c)
                 start += len(pts)
         columns = np.hstack(cols) if cols else np.zeros((3, 0))
         return cls(tuple(t.name for t in thrusters), columns, tuple(ranges), tuple(owners),
-                   math.cos(max(steps) / 2.0), f_scale, f_scale * arm, sides)
+                   min(cs), f_scale, f_scale * arm, sides)
 
     def max_scale(self, tau: Array) -> float:
         """s* = max s such that s tau is attainable with the inner polygons (capped at S_CAP); tau is the
