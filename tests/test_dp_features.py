@@ -589,11 +589,12 @@ def test_an_edge_a_piece_shares_with_a_zone_is_the_piece_s_in_every_turn(full_ci
         az.update(alpha_min_deg=-170.0, alpha_max_deg=170.0)
     d = paper_dict()
     d["thruster"] = [az, _tunnel("bow", 30.0, -3e4, 3e4)]
-    zm = ZoneMap(make_vessel(d).thrusters[0])
+    t = make_vessel(d).thrusters[0]
+    zm = ZoneMap(t)
     lo, hi, _ = zm.zones[0]  # the zone's edges as the allocator holds them (the piece's in some turn)
     for edge in (lo, hi):
         region = zm.region_at(edge)
-        assert region is not None and region[2] == math.inf, (edge, region)
+        assert region is not None and region[2] == t.u_max, (edge, region)  # a piece: any thrust
     turns = (0.0, -360.0, 360.0) if full_circle else (0.0,)
     for turn in turns:
         inside = zm.region_at(math.radians(-90.0 + turn))

@@ -327,6 +327,15 @@ def zone_layout(t: Thruster) -> tuple[list[tuple[float, float]], list[tuple[floa
     return sorted(pieces), [(a, b, lv) for a, b, lv, _ in excluded]
 
 
+def zone_regions(t: Thruster) -> tuple[list[tuple[float, float, float]], list[tuple[float, float, float]]]:
+    """Where a zoned azimuth may point, with the most thrust there: its allowed pieces (u_max) and its zones
+    that allow some thrust (their level), as two lists (lo, hi, thrust) [rad, rad, N]. A zone that allows
+    none is only crossed (zones.py); the allocator, the capability analysis and the optimality reference
+    use these regions alike."""
+    pieces, zones = zone_layout(t)
+    return [(a, b, t.u_max) for a, b in pieces], [z for z in zones if z[2] > 0.0]
+
+
 def allowed_pieces(t: Thruster) -> list[tuple[float, float]]:
     """The allowed pieces (lo, hi) [rad] of the thruster's azimuth range between its forbidden zones."""
     return zone_layout(t)[0]

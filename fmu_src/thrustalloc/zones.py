@@ -43,7 +43,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .vessel import TWO_PI, Thruster, zone_layout
+from .vessel import TWO_PI, Thruster, zone_layout, zone_regions
 
 CROSS_GAIN = 0.25  # a crossing must gain this fraction of max v (see the module docstring)
 EDGE = 1e-6  # rad: an azimuth this close to its region's end is at the zone's edge
@@ -62,10 +62,10 @@ class ZoneMap:
     """One azimuth's regions and zones, with the geometry the allocator needs each sample."""
 
     def __init__(self, t: Thruster) -> None:
-        pieces, self.zones = zone_layout(t)
-        # Where the azimuth may rest (module docstring): (lo, hi, thrust level; inf: any), pieces first.
-        self._pieces = [(lo, hi, math.inf) for lo, hi in pieces]
-        self.regions = self._pieces + [z for z in self.zones if z[2] > 0.0]
+        self.zones = zone_layout(t)[1]
+        # Where the azimuth may rest (module docstring): (lo, hi, most thrust), pieces first.
+        self._pieces, self._levels = zone_regions(t)
+        self.regions = self._pieces + self._levels
         self._obstacles = [z for z in self.zones if z[2] <= 0.0]  # zones that are only crossed
         self.full = t.full_circle
         self.x, self.y = t.x, t.y
@@ -77,12 +77,9 @@ class ZoneMap:
     def region_at(self, a: float) -> tuple[float, float, float] | None:
         """The region (lo, hi, thrust level) holding a, shifted by whole turns into a's frame; None inside a
         zone that allows no thrust."""
-        for lo, hi, lv in self._pieces:
-            if lo <= a <= hi:
-                return lo, hi, lv
         turns = (0.0, -TWO_PI, TWO_PI) if self.full else (0.0,)
         # Pieces in every turn before zones: an edge a piece shares with a zone is the piece's.
-        for group in (self._pieces, self.regions[len(self._pieces):]):
+        for group in (self._pieces, self._levels):
             for turn in turns:
                 for lo, hi, lv in group:
                     if lo <= a + turn <= hi:

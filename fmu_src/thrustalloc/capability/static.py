@@ -109,10 +109,15 @@ def working_thrusters(vessel: Vessel, case: Case, thrust_factor: float = 1.0) ->
     unknown = set(case.failed) - {t.name for t in vessel.thrusters}
     if unknown:
         raise CapabilityError(f"case {case.name!r}: no thruster named {sorted(unknown)[0]!r} in {vessel.name!r}")
-    return tuple(t if thrust_factor == 1.0 else replace(
-        t, u_min=t.u_min * thrust_factor, u_max=t.u_max * thrust_factor,
-        forbidden_zones=tuple((a, b, level * thrust_factor) for a, b, level in t.forbidden_zones))
-        for t in vessel.thrusters if t.name not in case.failed)
+    return tuple(_scaled(t, thrust_factor) for t in vessel.thrusters if t.name not in case.failed)
+
+
+def _scaled(t: Thruster, factor: float) -> Thruster:
+    """The thruster with its thrust limits (and its zones' allowed thrust) times factor."""
+    if factor == 1.0:
+        return t
+    return replace(t, u_min=t.u_min * factor, u_max=t.u_max * factor,
+                   forbidden_zones=tuple((a, b, level * factor) for a, b, level in t.forbidden_zones))
 
 
 def bus_power_limits(vessel: Vessel, thrusters: tuple[Thruster, ...]) -> tuple[tuple[Thruster, ...], float]:
@@ -125,10 +130,7 @@ def bus_power_limits(vessel: Vessel, thrusters: tuple[Thruster, ...]) -> tuple[t
                     for t in thrusters if t.bus == bus)
         if w_max > p:
             factor[bus] = (p / w_max) ** (2.0 / 3.0)
-    scaled = tuple(t if t.bus not in factor else replace(
-        t, u_min=t.u_min * factor[t.bus], u_max=t.u_max * factor[t.bus],
-        forbidden_zones=tuple((a, b, level * factor[t.bus]) for a, b, level in t.forbidden_zones))
-        for t in thrusters)
+    scaled = tuple(_scaled(t, factor.get(t.bus, 1.0)) for t in thrusters)
     return scaled, min(factor.values(), default=1.0)
 
 

@@ -51,7 +51,7 @@ import numpy as np
 from numpy.typing import NDArray
 from scipy.optimize import Bounds, LinearConstraint, milp
 
-from ..vessel import TWO_PI, Thruster, zone_layout
+from ..vessel import TWO_PI, Thruster, zone_regions
 
 Array = NDArray[np.float64]
 
@@ -181,8 +181,8 @@ def thruster_pieces(t: Thruster, sides: int) -> list[tuple[Array, float]]:
     if t.forbidden_zones:
         # Ahead-only by the vessel file's rules: the force set is the union of the allowed pieces' sectors
         # (radius u_max) and the zones' (radius the zone's allowed thrust), each split into convex parts.
-        pieces_, zones = zone_layout(t)
-        regions = [(a0, a1, t.u_max) for a0, a1 in pieces_] + [(a0, a1, lv) for a0, a1, lv in zones if lv > 0.0]
+        pieces_, levels = zone_regions(t)
+        regions = pieces_ + levels
         if t.thrust_loss:
             return _lossy_pieces(t, [(a0, a1, radius, 0.0) for a0, a1, radius in regions], step)
         return [piece for a0, a1, radius in regions for piece in _convex_sectors(radius, a0, a1, step)]
