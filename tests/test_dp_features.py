@@ -383,6 +383,53 @@ def test_fallback_qp_with_rows_is_the_constrained_optimum(seed: int) -> None:
     assert f == pytest.approx(ref.fun, rel=1e-5, abs=1e-6)
 
 
+class _CountingBackend:
+    """The allocator's own backend, counting the QPs it solves."""
+
+    def __init__(self, inner: Any) -> None:
+        self.inner, self.name, self.solves = inner, inner.name, 0
+
+    def solve(self, problem: Any) -> Any:
+        self.solves += 1
+        return self.inner.solve(problem)
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(_random_bused_vessels(), st.integers(0, 2**32 - 1))
+def test_power_limited_rest_point_is_one_qp_per_sample(v: Vessel, seed: int) -> None:
+    """A command held with a bus on its power limit: the allocator comes to rest, and there the QP that
+    chooses the azimuths (thrust-rate limits lifted, sqp.py) steps within those rates, so each sample is one
+    QP. This holds only if the QP has the power row's curvature mu W'' (sqp._power_curvature): without it
+    the QP is nearly flat along the limit (the power's own curvature against a Q that is 1e6 times
+    stiffer), a rounding-level gradient along it becomes a long thrust step, the rates are broken, and
+    every sample at rest paid a second QP with the azimuths pinned (issue 11's benchmark: 1.95 QPs per
+    sample after a generator trip, and the drillship tracked its yaw moment 25 times worse)."""
+    assume(np.isfinite(v.thrust_rate_max).any())
+    rng = np.random.default_rng(seed)
+    tau = rng.uniform(-1, 1, 3) * v.tau_bound
+    free = Allocator(v, global_search=False)
+    for _ in range(300):
+        r = free.step(tau, power_available=np.full(v.n_buses, np.inf))
+    per_bus = np.zeros(v.n_buses)
+    np.add.at(per_bus, np.array(v.bus_index), _power(v, r.u))
+    assume(per_bus.max() > 1e3)
+    available = per_bus * 0.5  # every bus that draws power is held to half of it: the limit binds
+    alloc = Allocator(v, global_search=False)
+    counting = _CountingBackend(alloc._sqp.backend)  # noqa: SLF001 - counts the allocator's own solves
+    alloc._sqp.backend = counting  # noqa: SLF001
+    zs = []
+    for _ in range(600):
+        r = alloc.step(tau, power_available=available)
+        zs.append(np.concatenate([r.u / np.maximum(v.u_max, -v.u_min), r.alpha]))
+    moving = np.abs(np.diff(zs[-50:], axis=0)).max()
+    assume(moving < 1e-9)  # at rest (a light azimuth may still creep at Omega's pace: not this test's case)
+    assert r.status & Status.POWER_LIMITED
+    before = counting.solves
+    for _ in range(20):
+        alloc.step(tau, power_available=available)
+    assert counting.solves - before == 20
+
+
 def test_power_limited_slack_follows_q() -> None:
     """With both buses at a fraction of what the command needs (each azimuth can give at most 56 kN, the
     tunnels 40 kN, for 100 kN surge and 2 MN m yaw), the slack takes the loss where Q is small: a heavy

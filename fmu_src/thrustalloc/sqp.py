@@ -65,6 +65,14 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
   compared at points that meet it. Scaling only lowers |u|; the power limit then overrides a thrust
   decrease-rate limit and a must-run u_min, as a fault does (fast load reduction). When the limit bites
   the slack takes what is lost, weighted by Q, as for any unattainable command.
+  The row's curvature belongs in the QP's Hessian (that of the Lagrangian, as in any SQP method): a bus on
+  its limit adds mu W''(u_k) to its thrusters' curvature, mu its multiplier. Without it the QP is nearly
+  flat along the limit (the power's own curvature against a Q ~1e6 times stiffer), a rounding-level
+  gradient along it became a thrust step far beyond the rates, and every power-limited sample paid the
+  pinned second QP (1.95 QPs a sample on the PSV after a generator trip, against 1.02 with the curvature;
+  the drillship's yaw error while tracking was 26 times larger). mu is estimated from the first-order
+  conditions with the previous QP's force multipliers (no state of its own); "on its limit" is drawing at
+  least POWER_ACTIVE of P at u_k (after a trip the recovery puts it exactly at P).
 - Reverse thrust has its own power coefficient where the vessel gives one (cost.py: the QP's curvature is
   the larger k's, so the model stays a majoriser across zero); thrust loss beta(alpha) enters through
   B's columns (effectiveness.Layout); forbidden zones through the sample's bounds (zones.py).
@@ -87,6 +95,8 @@ from .vessel import Vessel, Weights
 Array = NDArray[np.float64]
 
 ARMIJO = 1e-4  # sufficient-decrease fraction of the QP's predicted decrease
+# A bus drawing at least this fraction of its available power counts as on its limit (its row's curvature).
+POWER_ACTIVE = 0.95
 MAX_HALVINGS = 8  # t down to 1/256; below that the step is not worth taking
 
 
@@ -211,6 +221,8 @@ class SqpStep:
         m = self._m
         u_k = z_k[:m]
         grad_u, s_u = self._power.gradient_and_scale(u_k)
+        if bounds.power is not None:
+            self._power_curvature(lin, u_k, grad_u, s_u, bounds.power, lam)
         pen, pen_curv = self._penalty(lin, bounds)
         l0, l1, l2 = lam
         f_u, f_a, s_a = [], [], []
@@ -253,6 +265,33 @@ class SqpStep:
         if bounds.power is not None:
             self._power_rows(problem, u_k, f_u, bounds)
         return problem, scaling
+
+    def _power_curvature(
+        self, lin: Linearisation, u_k: list[float], grad_u: list[float], s_u: list[float], power: list[float],
+        lam: list[float],
+    ) -> None:
+        """The power rows' share of the Lagrangian's Hessian, mu_bus W''(u_k), added to the thrust curvature of each
+        bus that draws its available power at u_k (module docstring, "power limits"): s_u of its thrusters
+        becomes s_u / sqrt(1 + mu / 2) (the QP's thrust curvature is 2 W''). mu is the least-squares multiplier
+        of the first-order conditions b_i' lambda = (1 + mu) W'_i over the bus's thrusters, with lambda the
+        force rows' multipliers of the previous QP, and 0 if negative."""
+        l0, l1, l2 = lam
+        b, kb, sqrt = lin.b, self._k_both, math.sqrt
+        for members, p in zip(self._bus_members, power, strict=False):
+            if p == math.inf:
+                continue
+            w = num = den = 0.0
+            for i in members:
+                w += thruster_power(u_k[i], kb[i])
+                g = grad_u[i]
+                bi = b[i]
+                num += g * (l0 * bi[0] + l1 * bi[1] + l2 * bi[2] - g)
+                den += g * g
+            if w < POWER_ACTIVE * p or den <= 0.0 or num <= 0.0:
+                continue
+            c = 1.0 / sqrt(1.0 + 0.5 * num / den)
+            for i in members:
+                s_u[i] *= c
 
     def _power_rows(self, problem: QPProblem, u_k: list[float], f_u: list[float], bounds: SampleBounds) -> None:
         """The linearised power limit of each bus that could exceed its available power within this sample's
