@@ -399,7 +399,7 @@ class _CountingBackend:
 def test_power_limited_rest_point_is_one_qp_per_sample(v: Vessel, seed: int) -> None:
     """A command held with a bus on its power limit: the allocator comes to rest, and there the QP that
     chooses the azimuths (thrust-rate limits lifted, sqp.py) steps within those rates, so each sample is one
-    QP. This holds only if the QP has the power row's curvature mu W'' (sqp._power_curvature): without it
+    QP. This holds only if the QP has the power row's curvature mu W'' (sqp.SqpStep._power_rows): without it
     the QP is nearly flat along the limit (the power's own curvature against a Q that is 1e6 times
     stiffer), a rounding-level gradient along it becomes a long thrust step, the rates are broken, and
     every sample at rest paid a second QP with the azimuths pinned (issue 11's benchmark: 1.95 QPs per

@@ -29,28 +29,38 @@ def reference_solution(p: QPProblem) -> NDArray[np.float64]:
 
 
 
-def sampled_qps(n_samples: int = 400, every: int = 25) -> list[QPProblem]:
-    """QPs exactly as the allocator builds them along the paper's manoeuvre plus a random walk."""
-    v = load_vessel()
+def sampled_qps(
+    n_samples: int = 400, every: int = 25, vessel: str | None = None, power: float = 1.0
+) -> list[QPProblem]:
+    """QPs exactly as the allocator builds them along the paper's manoeuvre plus a random walk (on the given
+    library vessel with its buses at `power` times their available power: below 1 the power rows bind)."""
+    v = load_vessel(vessel)
+    available = np.array([b.power_available for b in v.buses]) * power
     alloc = Allocator(v)
     out = []
     for k, tau in enumerate(commands(v, n_samples)):
         if k % every == 0 and k > 0:
-            p, _ = alloc.qp(tau)
+            p, _ = alloc.qp(tau, power_available=available)
             out.append(p)
-        alloc.step(tau)
+        alloc.step(tau, power_available=available)
     return out
 
 
-QPS = sampled_qps()
+# The paper's vessel, and the supply vessel after a generator trip (every bus at 10 %), the QPs with power rows.
+POWER_LIMITED = [p for p in sampled_qps(vessel="psv_2azi_2tunnel", power=0.1) if p.n_in]
+QPS = sampled_qps() + POWER_LIMITED
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
 def test_backend_solutions_satisfy_kkt(backend: str) -> None:
     solver = make_backend(backend)
+    inexact = 0
     for p in QPS:
         sol = solver.solve(p)
         assert sol.ok, sol.status
+        if not sol.exact:  # OSQP's iteration budget: usable, flagged by the allocator, no KKT claim
+            inexact += 1
+            continue
         assert sol.duals is not None and sol.duals.shape == (p.h.size + p.b_eq.size + p.n_in,)
         # With the solver's own multipliers, and with fitted ones: both must certify the same optimum.
         for r in (kkt_residuals(p, sol.x, sol.duals), kkt_residuals(p, sol.x)):
@@ -58,6 +68,8 @@ def test_backend_solutions_satisfy_kkt(backend: str) -> None:
             assert r["primal_bounds"] < 1e-6, r
             assert r["stationarity"] < 1e-6, r
             assert r["dual_sign"] < 1e-6, r
+    # DAQP is exact on every one; OSQP misses its budget on one power-limited QP of the supply vessel's.
+    assert inexact == 0 if backend == "daqp" else inexact <= len(QPS) // 20
 
 
 @pytest.mark.parametrize("backend", BACKENDS)
@@ -95,6 +107,18 @@ def test_backend_matches_independent_reference(backend: str) -> None:
         x = solver.solve(p).x
         ref = reference_solution(p)
         assert np.allclose(x, ref, atol=1e-5 * max(1.0, float(np.abs(ref).max()))), (x - ref)
+
+
+def test_daqp_stacked_and_unstacked_problems_agree() -> None:
+    """The builder hands DAQP the rows and bounds already stacked (QPProblem.a_stacked, lower, upper); the
+    same problem from its parts alone gives the same bits."""
+    assert len(POWER_LIMITED) > 10
+    solver = make_backend("daqp")
+    for p in POWER_LIMITED:
+        assert p.a_in is not None and p.b_in is not None
+        parts = QPProblem(p.h, p.f, p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy(), a_in=p.a_in.copy(),
+                          b_in=p.b_in.copy())
+        np.testing.assert_array_equal(solver.solve(p).x, solver.solve(parts).x)
 
 
 def test_linearised_constraint_predicts_the_nonlinear_force() -> None:

@@ -391,15 +391,21 @@ class Allocator:
         n = len(self._bus_members)
         if power_available is None:
             p = self._power_default
-        elif (isinstance(power_available, np.ndarray) and power_available.dtype == np.float64
-              and power_available.shape == (n,) and bool((power_available >= 0.0).all())):
-            p = power_available.tolist()  # the usual case, checked at once (NaN fails >= 0)
         else:
-            p = _vector(power_available, n, "power_available (W per bus)")
+            if isinstance(power_available, np.ndarray) and power_available.dtype == np.float64 and (
+                power_available.shape == (n,)
+            ):
+                p = power_available.tolist()  # the usual case (a numpy comparison would cost ~1 us more)
+            else:
+                p = _vector(power_available, n, "power_available (W per bus)")
             for j, x in enumerate(p):
                 if not x >= 0.0:  # NaN fails too
                     raise ValueError(f"power_available[{j}] must be >= 0 W (inf: no limit), got {x}")
-        return p if any(x != math.inf for x in p) else None
+        limited = False
+        for x in p:
+            if x != math.inf:
+                limited = True
+        return p if limited else None
 
     def _command(self, tau: ArrayLike) -> tuple[list[float], int]:
         """The command this sample acts on: non-finite rejected (last accepted kept), absurd clamped."""

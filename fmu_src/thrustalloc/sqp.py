@@ -221,8 +221,10 @@ class SqpStep:
         m = self._m
         u_k = z_k[:m]
         grad_u, s_u = self._power.gradient_and_scale(u_k)
+        rows: list[float] = []  # the power rows, flat (n per row), and their right-hand sides
+        rhs: list[float] = []
         if bounds.power is not None:
-            self._power_curvature(lin, u_k, grad_u, s_u, bounds.power, lam)
+            rows, rhs = self._power_rows(lin, u_k, grad_u, s_u, bounds, lam)
         pen, pen_curv = self._penalty(lin, bounds)
         l0, l1, l2 = lam
         f_u, f_a, s_a = [], [], []
@@ -249,78 +251,70 @@ class SqpStep:
             bu1 += b1 * ui
             bu2 += b2 * ui
         q0, q1, q2 = self._s_slack
-        a_eq = np.array(r0 + d0 + [q0, 0.0, 0.0] + r1 + d1 + [0.0, q1, 0.0] + r2 + d2 + [0.0, 0.0, q2])
+        # The equality rows and the power rows in one matrix (a_eq and a_in are views of it), their bounds
+        # stacked after x's: what DAQP takes, built once (qp/base.py).
+        a_all = np.array(r0 + d0 + [q0, 0.0, 0.0] + r1 + d1 + [0.0, q1, 0.0] + r2 + d2 + [0.0, 0.0, q2] + rows)
         b_eq = [tau[0] - bu0, tau[1] - bu1, tau[2] - bu2]
         scaling = s_u + s_a + self._s_slack
         lo_x, hi_x = [], []
         for lo, hi, z, sc in zip(bounds.lo, bounds.hi, z_k, scaling, strict=False):
             lo_x.append((lo - z) / sc)
             hi_x.append((hi - z) / sc)
-        lower, upper = np.array(lo_x + self._minus_inf + b_eq), np.array(hi_x + self._inf + b_eq)
+        lower = np.array(lo_x + self._minus_inf + b_eq + [-math.inf] * len(rhs))
+        upper = np.array(hi_x + self._inf + b_eq + rhs)
         n = self._n
+        a_all = a_all.reshape(-1, n)
         problem = QPProblem(
-            h=self._h, f=np.array(f_u + f_a + self._zeros3), a_eq=a_eq.reshape(3, -1), b_eq=lower[n:],
+            h=self._h, f=np.array(f_u + f_a + self._zeros3), a_eq=a_all[:3], b_eq=lower[n : n + 3],
             lb=lower[:n], ub=upper[:n], lower=lower, upper=upper,
         )
-        if bounds.power is not None:
-            self._power_rows(problem, u_k, f_u, bounds)
+        if rhs:
+            problem.a_in, problem.b_in, problem.a_stacked = a_all[3:], upper[n + 3 :], a_all
         return problem, scaling
 
-    def _power_curvature(
-        self, lin: Linearisation, u_k: list[float], grad_u: list[float], s_u: list[float], power: list[float],
+    def _power_rows(
+        self, lin: Linearisation, u_k: list[float], grad_u: list[float], s_u: list[float], bounds: SampleBounds,
         lam: list[float],
-    ) -> None:
-        """The power rows' share of the Lagrangian's Hessian, mu_bus W''(u_k), added to the thrust curvature of each
-        bus that draws its available power at u_k (module docstring, "power limits"): s_u of its thrusters
-        becomes s_u / sqrt(1 + mu / 2) (the QP's thrust curvature is 2 W''). mu is the least-squares multiplier
-        of the first-order conditions b_i' lambda = (1 + mu) W'_i over the bus's thrusters, with lambda the
-        force rows' multipliers of the previous QP, and 0 if negative."""
-        l0, l1, l2 = lam
-        b, kb, sqrt = lin.b, self._k_both, math.sqrt
-        for members, p in zip(self._bus_members, power, strict=False):
-            if p == math.inf:
-                continue
-            w = num = den = 0.0
-            for i in members:
-                w += thruster_power(u_k[i], kb[i])
-                g = grad_u[i]
-                bi = b[i]
-                num += g * (l0 * bi[0] + l1 * bi[1] + l2 * bi[2] - g)
-                den += g * g
-            if w < POWER_ACTIVE * p or den <= 0.0 or num <= 0.0:
-                continue
-            c = 1.0 / sqrt(1.0 + 0.5 * num / den)
-            for i in members:
-                s_u[i] *= c
+    ) -> tuple[list[float], list[float]]:
+        """The power limits in the QP (module docstring, "power limits"), per bus with a finite available P.
 
-    def _power_rows(self, problem: QPProblem, u_k: list[float], f_u: list[float], bounds: SampleBounds) -> None:
-        """The linearised power limit of each bus that could exceed its available power within this sample's
-        thrust bounds: W_bus(u_k) + W'(u_k)' du <= P, in the scaled variables (W' s_u = f_u). A bus whose
-        largest power over the bounds (W is convex and 0 at 0: at an end) is within P gets no row."""
+        - the row W_bus(u_k) + W'(u_k)' du <= P in the scaled variables (W' s_u), for a bus that could exceed
+          P within this sample's thrust bounds (W is convex and 0 at 0: its largest over [lo, hi] is at an
+          end); the rows are returned flat (n per row) with their right-hand sides;
+        - the row's curvature mu W''(u_k), for a bus on its limit at u_k: s_u of its thrusters becomes
+          s_u / sqrt(1 + mu / 2) (the QP's thrust curvature is 2 W''), in place. mu is the least-squares
+          multiplier of the first-order conditions b_i' lambda = (1 + mu) W'_i over the bus's thrusters (lambda:
+          the force rows' multipliers of the previous QP), 0 if negative."""
         assert bounds.power is not None
-        rows, rhs = [], []
-        lo, hi, kb, sqrt = bounds.lo, bounds.hi, self._k_both, math.sqrt
+        l0, l1, l2 = lam
+        rows: list[float] = []
+        rhs: list[float] = []
+        b, lo, hi, kb, sqrt, n = lin.b, bounds.lo, bounds.hi, self._k_both, math.sqrt, self._n
         for members, p in zip(self._bus_members, bounds.power, strict=False):
             if p == math.inf:
                 continue
-            most = 0.0
-            for i in members:
-                a, b = -lo[i], hi[i]  # W is convex and 0 at 0: its largest over [lo, hi] is at an end
-                wl = kb[i][1] * a * sqrt(a) if a > 0.0 else 0.0
-                wh = kb[i][0] * b * sqrt(b) if b > 0.0 else 0.0
-                most += wl if wl > wh else wh
-            if most <= p:
-                continue
-            now = 0.0
+            now = most = num = den = 0.0
             for i in members:
                 now += thruster_power(u_k[i], kb[i])
-            row = [0.0] * self._n
+                lo_i, hi_i = -lo[i], hi[i]
+                wl = kb[i][1] * lo_i * sqrt(lo_i) if lo_i > 0.0 else 0.0
+                wh = kb[i][0] * hi_i * sqrt(hi_i) if hi_i > 0.0 else 0.0
+                most += wl if wl > wh else wh
+                g, bi = grad_u[i], b[i]
+                num += g * (l0 * bi[0] + l1 * bi[1] + l2 * bi[2] - g)
+                den += g * g
+            if now >= POWER_ACTIVE * p and num > 0.0:
+                c = 1.0 / sqrt(1.0 + 0.5 * num / den)
+                for i in members:
+                    s_u[i] *= c
+            if most <= p:
+                continue
+            row = [0.0] * n
             for i in members:
-                row[i] = f_u[i]
-            rows.append(row)
+                row[i] = grad_u[i] * s_u[i]
+            rows += row
             rhs.append(p - now)
-        if rows:
-            problem.a_in, problem.b_in = np.array(rows), np.array(rhs)
+        return rows, rhs
 
     def power_cap(
         self, lin: Linearisation, u: list[float], force_power: tuple[float, float, float, float], power: list[float]

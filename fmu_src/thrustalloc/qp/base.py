@@ -23,8 +23,8 @@ class QPProblem:
     """One QP: min 1/2 x' diag(h) x + f' x  s.t.  a_eq x = b_eq,  a_in x <= b_in,  lb <= x <= ub.
 
     n variables, p equality rows, r optional inequality rows (module docstring); plain float64 arrays, shapes
-    as on each field. lower/upper, when given, are (lb, b_eq) and (ub, b_eq) stacked, for backends that take
-    the bounds of x and A_eq x together.
+    as on each field. lower/upper, when given, are the bounds of x, A_eq x and A_in x stacked, (lb, b_eq, -inf)
+    and (ub, b_eq, b_in), with a_stacked = (a_eq; a_in) when there are rows, for backends that take them so.
     """
 
     h: Array  # (n,) diagonal of the Hessian, > 0
@@ -33,12 +33,13 @@ class QPProblem:
     b_eq: Array  # (p,)
     lb: Array  # (n,)
     ub: Array  # (n,)
-    # Optional: the same bounds stacked for (x, A_eq x), i.e. (lb, b_eq) and (ub, b_eq), when the builder
-    # has them at hand (saves a backend that wants them so, DAQP, two concatenations a sample).
-    lower: Array | None = None
-    upper: Array | None = None
+    # Optional: the same bounds stacked for (x, A_eq x, A_in x), i.e. (lb, b_eq, -inf) and (ub, b_eq, b_in),
+    # when the builder has them at hand (saves a backend that wants them so, DAQP, the concatenations).
+    lower: Array | None = None  # (n + p + r,)
+    upper: Array | None = None  # (n + p + r,)
     a_in: Array | None = None  # (r, n) rows of A_in x <= b_in; None: no inequality rows
     b_in: Array | None = None  # (r,)
+    a_stacked: Array | None = None  # (p + r, n): a_eq over a_in, given with lower/upper when r > 0
 
     @property
     def n_in(self) -> int:

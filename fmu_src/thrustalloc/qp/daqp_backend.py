@@ -49,8 +49,7 @@ class DaqpBackend:
     name = "daqp"
 
     def __init__(self) -> None:
-        self._shape = (-1, -1, -1)
-        self._sense = np.zeros(0, dtype=ctypes.c_int)
+        self._senses: dict[tuple[int, int, int], np.ndarray] = {}  # per (n, p, r): power rows come and go
         self._h_src: np.ndarray | None = None
         self._hess = np.zeros((0, 0))
 
@@ -58,24 +57,24 @@ class DaqpBackend:
         """Solve the problem with DAQP (exact to its tolerance); a failure is ok=False with DAQP's exit status."""
         a_in = problem.a_in
         n, p, r = problem.h.size, problem.b_eq.size, 0 if a_in is None else a_in.shape[0]
-        if (n, p, r) != self._shape:
-            self._shape = (n, p, r)
+        sense = self._senses.get((n, p, r))
+        if sense is None:
             # Simple bounds first (interpreted as bounds because b has more entries than A rows),
             # then the equality rows of constraint (9) (sense 5: equality), then any inequality rows
             # (sense 0, with -inf below). DAQP does not write to this array.
-            self._sense = np.concatenate([np.zeros(n), np.full(p, 5), np.zeros(r)]).astype(ctypes.c_int)
+            sense = np.concatenate([np.zeros(n), np.full(p, 5), np.zeros(r)]).astype(ctypes.c_int)
+            self._senses[(n, p, r)] = sense
         if problem.h is not self._h_src or problem.h.flags.writeable:
             # A read-only h passed again is the same h: keep its dense matrix.
             self._hess, self._h_src = np.diag(problem.h), problem.h
-        bu = problem.upper if problem.upper is not None else np.concatenate([problem.ub, problem.b_eq])
-        bl = problem.lower if problem.lower is not None else np.concatenate([problem.lb, problem.b_eq])
-        a = problem.a_eq
-        if r:
-            assert a_in is not None and problem.b_in is not None
-            a = np.vstack([a, a_in])
-            bu = np.concatenate([bu, problem.b_in])
-            bl = np.concatenate([bl, np.full(r, -np.inf)])
-        x, _fval, exitflag, info = daqp.solve(self._hess, problem.f, a, bu, bl, self._sense, sing_tol=SING_TOL)
+        bu, bl, a = problem.upper, problem.lower, problem.a_eq if r == 0 else problem.a_stacked
+        if bu is None or bl is None or a is None:  # not stacked by the builder: stack here
+            a = problem.a_eq
+            bu, bl = np.concatenate([problem.ub, problem.b_eq]), np.concatenate([problem.lb, problem.b_eq])
+            if a_in is not None and problem.b_in is not None:
+                a = np.vstack([a, a_in])
+                bu, bl = np.concatenate([bu, problem.b_in]), np.concatenate([bl, np.full(r, -np.inf)])
+        x, _fval, exitflag, info = daqp.solve(self._hess, problem.f, a, bu, bl, sense, sing_tol=SING_TOL)
         status, usable = EXIT_FLAGS.get(exitflag, (f"unknown_exitflag_{exitflag}", False))
         # One sum is non-finite iff any entry is (a Python sum: cheaper than numpy's for a few entries).
         ok = usable and math.isfinite(sum(x.tolist()))
