@@ -403,7 +403,7 @@ def test_power_limited_rest_point_is_one_qp_per_sample(v: Vessel, seed: int) -> 
     the QP is nearly flat along the limit (the power's own curvature against a Q that is 1e6 times
     stiffer), a rounding-level gradient along it becomes a long thrust step, the rates are broken, and
     every sample at rest paid a second QP with the azimuths pinned (issue 11's benchmark: 1.95 QPs per
-    sample after a generator trip, and the drillship tracked its yaw moment 25 times worse)."""
+    sample after a generator trip, and the drillship tracked its yaw moment 26 times worse)."""
     assume(np.isfinite(v.thrust_rate_max).any())
     rng = np.random.default_rng(seed)
     tau = rng.uniform(-1, 1, 3) * v.tau_bound
