@@ -374,6 +374,28 @@ def test_random_vessels_settle_without_cycles_within_limits(v: Vessel, seed: int
         assert settled(rs, 50, STILL), "still moving after the rate-limited time"
 
 
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)
+@given(random_vessels(), st.integers(0, 2**32 - 1))
+def test_at_rest_a_tiny_command_change_is_still_followed(v: Vessel, seed: int) -> None:
+    """At rest the line search tries only the full step once the QP's predicted decrease is at phi's
+    rounding (sqp.ROUNDING). That must not freeze the allocator: from rest, the command scaled by 1 + 1e-4
+    is followed, the achieved force ending as close to the new command as it was to the old one (to a
+    tenth of the change). (Scaled, so that no idle azimuth has to turn: a change the idle rule counts as
+    met, within 1e-3 of the reach, is not followed by turning one.)"""
+    rng = np.random.default_rng(seed)
+    tau = attainable(v, rng)
+    assume(np.abs(tau).max() > 0.05 * v.tau_bound.min())
+    alloc = Allocator(v, global_search=False)
+    rs = steps(alloc, tau, 1500)
+    assume(settled(rs, 50, 1e-9) and not rs[-1].status & Status.SATURATED)  # at rest, the command met
+    assert rs[-1].path == "held"
+    new = tau * (1.0 + 1e-4)
+    after = steps(alloc, new, 300)[-1]
+    error_before = np.abs(rs[-1].tau_achieved - tau)
+    error_after = np.abs(after.tau_achieved - new)
+    assert np.all(error_after <= error_before + 0.1 * np.abs(new - tau)), (error_before, error_after, new - tau)
+
+
 # --- 9. bad arguments ------------------------------------------------------------------------------------------
 
 

@@ -209,7 +209,12 @@ def bench_search(vessel: Vessel, tau: Array) -> dict[str, Any]:
     # One command held: every round of the search runs, then it rests.
     hold = np.repeat(tau[len(tau) // 2][None, :], search_samples(vessel) + 50, axis=0)
     one = float(np.sum(_timed(Allocator(vessel), hold)) - np.sum(_timed(Allocator(vessel, global_search=False), hold)))
+    # At rest (a DP vessel's steady state): the command held until the allocation is still, then timed.
+    resting = Allocator(vessel, global_search=False)
+    _timed(resting, np.repeat(tau[len(tau) // 2][None, :], 1000, axis=0))
+    rest = np.asarray(_timed(resting, np.repeat(tau[len(tau) // 2][None, :], 500, axis=0)))
     return {
+        "at_rest_median_us": float(np.median(rest)) * 1e6,
         "step_median_us": float(np.median(plain)) * 1e6, "step_p99_us": float(np.percentile(plain, 99)) * 1e6,
         "with_search_median_us": float(np.median(searched)) * 1e6,
         "with_search_p99_us": float(np.percentile(searched, 99)) * 1e6,
@@ -315,15 +320,17 @@ def table(res: dict[str, Any]) -> str:
         )
     lines += [
         "",
-        "Per library vessel (default backend, same commands without and with the global search):",
+        "Per library vessel (default backend, same commands without and with the global search; at rest: one",
+        "command held until the allocation is still, search off):",
         "",
-        "| vessel | m | step median [us] | step p99 [us] | with search median [us] | with search p99 [us] "
-        "| search amortised [us/sample] | one whole search [ms] |",
-        "|---|---|---|---|---|---|---|---|",
+        "| vessel | m | step median [us] | step p99 [us] | at rest median [us] | with search median [us] "
+        "| with search p99 [us] | search amortised [us/sample] | one whole search [ms] |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for name, r in res.get("vessels", {}).items():
         lines.append(
             f"| {name} | {r['m']} | {r['step_median_us']:.1f} | {r['step_p99_us']:.1f} | "
+            f"{r['at_rest_median_us']:.1f} | "
             f"{r['with_search_median_us']:.1f} | {r['with_search_p99_us']:.1f} | {r['search_amortised_us']:.1f} | "
             f"{r['one_search_ms']:.1f} |"
         )

@@ -46,6 +46,12 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
   the QP chooses with the thrust-rate limits lifted (magnitude limits kept); if that step's thrust
   breaks a thrust-rate limit, the QP is solved again with the azimuths pinned there and the real
   thrust bounds (two QPs only in that case). The force error while the thrust ramps is reported.
+- At rest (a command held until the allocation is still, a DP vessel's usual state) the QP's predicted
+  decrease is phi's rounding (+-2e-16 of phi), no trial point decreases phi, and the line search tried
+  all nine and held, at 3-4x the cost of a moving sample. Decision: when the predicted decrease is below
+  ROUNDING (1e-14) of phi, only the full step is tried. The converging tail keeps its steps: there the
+  full step is accepted down to a predicted 3e-16 of phi (measured on the paper vessel); halving a step
+  whose whole predicted gain is ~50 ulps of phi could not gain more.
 - With more than one iteration per sample the azimuth term stays (alpha - alpha_prev)' Omega (...) about
   the previous *sample*, and the rate bounds stay relative to it: iterations refine, they do not add rate.
 - The QP is scaled (x = S x~ with S = diag(1/sqrt(H))) so every backend sees H = I whatever the
@@ -98,6 +104,7 @@ ARMIJO = 1e-4  # sufficient-decrease fraction of the QP's predicted decrease
 # A bus drawing at least this fraction of its available power counts as on its limit (its row's curvature).
 POWER_ACTIVE = 0.95
 MAX_HALVINGS = 8  # t down to 1/256; below that the step is not worth taking
+ROUNDING = 1e-14  # a predicted decrease below this fraction of phi is at its rounding: no halving
 
 
 @dataclass(slots=True)
@@ -501,7 +508,9 @@ class SqpStep:
         t = 1.0
         best: tuple[float, float, list[float], Linearisation, tuple[float, float, float, float]] | None = None
         k = self._k
-        for _ in range(MAX_HALVINGS + 1):
+        # A predicted decrease at phi's rounding: the full step only (module docstring, "at rest").
+        halvings = MAX_HALVINGS if predicted > ROUNDING * abs(phi0) else 0
+        for _ in range(halvings + 1):
             # Clipping is the one place every limit is enforced: whatever the solver's tolerance.
             z = []
             for zi, di, lo_i, hi_i in zip(z_k, d, lo, hi, strict=False):
