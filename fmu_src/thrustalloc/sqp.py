@@ -48,7 +48,7 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
   thrust bounds (two QPs only in that case). The force error while the thrust ramps is reported.
 - At rest (a command held until the allocation is still, a DP vessel's usual state) the QP's predicted
   decrease is phi's rounding (+-2e-16 of phi), no trial point decreases phi, and the line search tried
-  all nine and held, at 3-4x the cost of a moving sample. Decision: when the predicted decrease is below
+  all nine and held, at 3.3-4.5x the cost of a moving sample. Decision: when the predicted decrease is below
   ROUNDING (1e-14) of phi, only the full step is tried. The converging tail keeps its steps: there the
   full step is accepted down to a predicted 3e-16 of phi (measured on the paper vessel); halving a step
   whose whole predicted gain is ~50 ulps of phi could not gain more.
