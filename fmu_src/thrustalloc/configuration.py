@@ -12,9 +12,11 @@ gives no benefit at all). A real vessel cannot be left there. Decision:
   the extended pseudo-inverse (each azimuth a free 2-D force, least-norm forces giving the command), and
   quasi-random configurations (a Halton sequence over the
   sectors, continued from search to search, so repeated searches look elsewhere), and in the first round
-  of a command one "flip" per zoned azimuth: the current configuration with that azimuth on the far side
-  of its nearest zone (a better combination of regions is often one flip away, and with six zoned
-  azimuths random starts meet a given combination rarely).
+  of a command one "flip" per zoned azimuth: the best configuration the round has found (the flips come
+  last) with that azimuth on the far side of its nearest zone (a better combination of regions is often
+  one flip away, and with six zoned azimuths random starts meet a given combination rarely). Flipping
+  the best rather than the current configuration: on the drillship 17 instead of 12 of 40 intact cases
+  beat the optimality reference, and the worst gap after a fault is cleared fell from 0.85 % to 0.36 %.
 - The search runs ITERATIONS_PER_SECOND local iterations per second of allocation time, at most
   MAX_ITERATIONS_PER_SAMPLE in one sample (bounded time per sample, its cost measured separately in the
   benchmark): 4 a sample at 10 Hz, one every 2.5 samples at 100 Hz, so a fast allocator (a 100 Hz
@@ -289,6 +291,8 @@ class ConfigurationSearch:
         if index == 1:
             u, alpha = self._pseudo_inverse_start(s.tau, self._healthy(s), alpha)
         elif index >= 2 + RANDOM_STARTS:
+            if s.best_z:  # from the best configuration this round has found (the flips come last)
+                u, alpha = list(s.best_z[:m]), list(s.best_z[m:])
             i = self._flips[index - 2 - RANDOM_STARTS]
             zm = self._zones[i] if self._zones is not None else None
             if zm is not None:
