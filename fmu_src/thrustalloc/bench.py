@@ -59,7 +59,9 @@ class _Recording:
     def solve(self, p: QPProblem) -> QPSolution:
         sol = self.inner.solve(p)
         if self.record:
-            copy = QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy())
+            copy = QPProblem(p.h.copy(), p.f.copy(), p.a_eq.copy(), p.b_eq.copy(), p.lb.copy(), p.ub.copy(),
+                             a_in=None if p.a_in is None else p.a_in.copy(),
+                             b_in=None if p.b_in is None else p.b_in.copy())
             self.last = (copy, sol)
         return sol
 
