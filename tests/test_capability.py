@@ -267,6 +267,20 @@ def test_a_bus_power_limit_that_binds_lowers_capability_and_one_that_cannot_chan
     assert all(a.wind_speed <= a.wind_speed_upper for a in low)
 
 
+def test_scaled_thrusters_keep_their_initial_thrust_within_their_limits() -> None:
+    """A thruster initialised at full thrust, its limits scaled by a thrust factor or a bus power limit: still
+    a valid thruster (its initial thrust scaled with them), not a vessel error."""
+    d = paper_dict()
+    for t in d["thruster"]:
+        t.update(u_init_N=t["u_max_N"], bus="A")
+    d["bus"] = [{"name": "A", "power_available_W": 1e5}]
+    v = make_vessel(d)
+    half = working_thrusters(v, Case(INTACT), 0.5)
+    assert all(t.u_max == 0.5 * o.u_max and t.u_init == t.u_max for t, o in zip(half, v.thrusters, strict=True))
+    limited, f = bus_power_limits(v, v.thrusters)
+    assert f < 1.0 and all(t.u_init == t.u_max == f * o.u_max for t, o in zip(limited, v.thrusters, strict=True))
+
+
 def test_must_run_thruster_is_refused() -> None:
     with pytest.raises(CapabilityError, match="must run"):
         thruster_pieces(_thruster("fixed", u_min=5e3, u_max=1e5), 36)
@@ -456,6 +470,10 @@ def _bad_file(tmp_path: Path, edit: Any) -> str:
     (lambda d: d["main_data"].update(wind_area_side_m2="big"), "main_data.wind_area_side_m2: must be a number"),
     (lambda d: d["main_data"].update(waterplane_area_aft_m2=1e4), "main_data.waterplane_area_aft_m2: must be in"),
     (lambda d: d["thruster"][0].update(u_min_N=1000.0, u_init_N=1000.0), "must run"),
+    # Astern only, on a bus with a power limit: refused the same way (its power was taken as complex).
+    (lambda d: (d["thruster"][0].update(u_min_N=-3e4, u_max_N=-1e4, u_init_N=-1e4),
+                [t.update(bus="A") for t in d["thruster"]], d.update(bus=[{"name": "A", "power_available_W": 1e5}])),
+     "must run"),
 ])
 def test_bad_input_is_one_line(tmp_path: Path, edit: Any, needle: str) -> None:
     path = _bad_file(tmp_path, edit)

@@ -31,6 +31,7 @@ import math
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field, replace
 
+from ..sqp import thruster_power
 from ..vessel import MainData, Thruster, Vessel
 from .environment import BEAUFORT, BOW_SECTOR_DEG, DYNAMIC_FACTOR, MAX_NUMBER, environment_load, sea_state
 from .thrust_sets import CapabilityError, ThrustSets
@@ -113,10 +114,11 @@ def working_thrusters(vessel: Vessel, case: Case, thrust_factor: float = 1.0) ->
 
 
 def _scaled(t: Thruster, factor: float) -> Thruster:
-    """The thruster with its thrust limits (and its zones' allowed thrust) times factor."""
+    """The thruster with its thrust limits, its initial thrust (kept within them) and its zones' allowed thrust
+    times factor."""
     if factor == 1.0:
         return t
-    return replace(t, u_min=t.u_min * factor, u_max=t.u_max * factor,
+    return replace(t, u_min=t.u_min * factor, u_max=t.u_max * factor, u_init=t.u_init * factor,
                    forbidden_zones=tuple((a, b, level * factor) for a, b, level in t.forbidden_zones))
 
 
@@ -126,7 +128,8 @@ def bus_power_limits(vessel: Vessel, thrusters: tuple[Thruster, ...]) -> tuple[t
     available = {b.name: b.power_available for b in vessel.buses}
     factor: dict[str, float] = {}
     for bus, p in available.items():
-        w_max = sum(max(t.k * t.u_max**1.5, t.k_rev * (-min(t.u_min, 0.0)) ** 1.5)
+        # W is convex: its largest over [u_min, u_max] is at an end (either side of zero, or both).
+        w_max = sum(max(thruster_power(t.u_min, (t.k, t.k_rev)), thruster_power(t.u_max, (t.k, t.k_rev)))
                     for t in thrusters if t.bus == bus)
         if w_max > p:
             factor[bus] = (p / w_max) ** (2.0 / 3.0)
