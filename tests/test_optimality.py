@@ -27,7 +27,7 @@ Array = NDArray[np.float64]
 STEADY_SURGE = np.array([144e3, 0.0, 0.0])  # the paper's steady state: 36 % of the total surge force
 
 
-def direct_criterion(vessel: Vessel, u: Array, alpha: Array, tau: Array, healthy: Array) -> float:
+def direct_criterion(vessel: Vessel, u: Array, alpha: Array, tau: Array, healthy: NDArray[np.bool_]) -> float:
     """J written out the plain way: B column by column over the healthy thrusters, np.linalg.det."""
     cols = [np.array([math.cos(a), math.sin(a), x * math.sin(a) - y * math.cos(a)])
             for a, x, y, h in zip(alpha, vessel.x, vessel.y, healthy, strict=True) if h]
