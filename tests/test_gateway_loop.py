@@ -274,7 +274,8 @@ def _authenticators(tmp_path: Path, codec: Codec) -> tuple[Authenticator, Authen
     key_file = tmp_path / "bus.key"
     write_key_file(key_file)
     keys = load_keys(key_file)
-    ids = sorted(set(codec.rx) | set(codec.tx_ids))
+    # Each ID's SecOC data ID, as app.make_authenticator gives the gateway (the table's, dbc.DATA_IDS).
+    ids = codec.data_ids
     return Authenticator(keys, ids, store=FreshnessStore(tmp_path / "gw.fresh")), Authenticator(keys, ids)
 
 
@@ -286,7 +287,7 @@ def test_authenticated_mode_serves_valid_frames_and_no_forger_takes_over(tmp_pat
     pair = _authenticators(tmp_path, codec)
     other_key = tmp_path / "other.key"
     write_key_file(other_key)
-    ids = sorted(set(codec.rx) | set(codec.tx_ids))
+    ids = codec.data_ids
     for rig in _start(auth=pair):
         genuine = (100000.0, 0.0, 100000.0)
         rig.drive_until_attained(genuine, 80)

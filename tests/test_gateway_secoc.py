@@ -408,7 +408,8 @@ def test_fd_dbc_describes_the_secured_frames() -> None:
     for m in db.messages:
         c = classic.get_message_by_frame_id(m.frame_id)
         assert m.is_fd and m.length == 24 and m.name == c.name
-        assert m.dbc is not None and m.dbc.attributes["SecOC_DataID"].value == m.frame_id
+        # one data ID per message (dbc.DATA_IDS) for the MAC and the CRC
+        assert m.dbc is not None and m.dbc.attributes["SecOC_DataID"].value == proto.DATA_IDS[m.name]
         assert m.dbc.attributes["E2E_DataID"].value == c.dbc.attributes["E2E_DataID"].value  # type: ignore[union-attr]
         for s in c.signals:  # the authentic PDU is the classic frame, bit for bit
             fs = m.get_signal_by_name(s.name)

@@ -46,8 +46,8 @@ def make_authenticator(cfg: GatewayConfig, codec: Codec, start: bool = True) -> 
         kid, _, kcv = cfg.key_check.partition(":")
         expect = {int(kid): kcv.lower()}
     keys = load_keys(cfg.key_file, expect)
-    ids = sorted(set(codec.rx) | set(codec.tx_ids))
-    auth = Authenticator(keys, ids, store=FreshnessStore(cfg.freshness_file))
+    # Every ID of the protocol, each with its data ID from the DBC (the E2E one, dbc.DATA_IDS).
+    auth = Authenticator(keys, codec.data_ids, store=FreshnessStore(cfg.freshness_file))
     if start:
         auth.start_tx(codec.tx_ids)  # the leases' one durable write, now rather than in the first cycle
     return auth

@@ -101,7 +101,7 @@ def bench_one(
             key = Path(tmp) / "bus.key"
             write_key_file(key)
             secured = ["--auth", "secoc", "--key-file", str(key), "--freshness-file", str(Path(tmp) / "fresh.json")]
-            peer_auth = Authenticator(load_keys(key), sorted(set(codec.rx) | set(codec.tx_ids)))
+            peer_auth = Authenticator(load_keys(key), codec.data_ids)
         cmd = [
             sys.executable,
             "-m",

@@ -263,11 +263,12 @@ def cmd_decode(args: argparse.Namespace) -> int:
 
 
 def cmd_gen_dbc(args: argparse.Namespace) -> int:
-    """`gen-dbc`: write the protocol's DBC for this many thrusters and these scales ("-": stdout). Exit status 0."""
+    """`gen-dbc`: write the protocol's DBC for this many thrusters and buses and these scales ("-": stdout), its data
+    IDs from the protocol's table (dbc.DATA_IDS). Exit status 0."""
     from . import dbc as proto
 
     s = proto.Scales(thrust_range=args.thrust_range, azimuth_range=args.azimuth_range)
-    text = proto.generate(args.thrusters, s)
+    text = proto.generate(args.thrusters, s, args.buses)
     if args.output == "-":
         sys.stdout.write(text)
     else:
@@ -356,6 +357,7 @@ def _main(argv: list[str] | None) -> int:
     p = sub.add_parser("gen-dbc", help="write the protocol's DBC (e.g. with wider ranges for another vessel)")
     p.add_argument("-o", "--output", default="-", help="output file (default stdout)")
     p.add_argument("--thrusters", type=int, default=8, help="per-thruster messages (default 8, the maximum)")
+    p.add_argument("--buses", type=int, default=4, help="per-bus messages (default 4, the maximum)")
     p.add_argument("--thrust-range", type=float, default=320000.0, help="|thrust| range in N (10 N/bit)")
     p.add_argument("--azimuth-range", type=float, default=3.2, help="|azimuth| range in rad (1e-4 rad/bit)")
     p.set_defaults(run=cmd_gen_dbc)

@@ -240,6 +240,11 @@ def _e2e_message(db: Database, name: str) -> E2EMessage:
         raise DbcError(f'DBC message {name}: no E2E_DataID attribute (BA_ "E2E_DataID" BO_ {msg.frame_id} <0..255>;)'
                        " - both ends must use the same data ID; regenerate the DBC with `thrustalloc-gateway gen-dbc`")
     data_id = int(attrs["E2E_DataID"].value)
+    want = proto.DATA_IDS.get(name)
+    if want is not None and data_id != want:
+        # E.g. a DBC from before the table, whose data IDs collided (issue 18): both ends must use the table's.
+        raise DbcError(f"DBC message {name}: E2E_DataID {data_id}, but the protocol's is {want} (thrustalloc_gateway"
+                       ".dbc.DATA_IDS) - an older DBC? regenerate it with `thrustalloc-gateway gen-dbc`")
     payload = tuple(s.name for s in msg.signals if s.name not in (crc[0].name, cnt[0].name))
     return E2EMessage(msg, data_id, crc[0].name, cnt[0].name, payload)
 
@@ -284,8 +289,11 @@ class Codec:
         self.source = source
         self.m = m
         self.n_buses = n_buses
+        # One data ID per message in dbc.DATA_IDS: a vessel beyond its rows cannot be carried.
         if m > proto.MAX_THRUSTERS:
             raise DbcError(f"{source}: the protocol carries at most {proto.MAX_THRUSTERS} thrusters, vessel has {m}")
+        if n_buses > proto.MAX_BUSES:
+            raise DbcError(f"{source}: the protocol carries at most {proto.MAX_BUSES} buses, vessel has {n_buses}")
         try:
             self.tau = _e2e_message(db, "TauCommand")
             self.status = _e2e_message(db, "GatewayStatus")
@@ -294,8 +302,6 @@ class Codec:
             self.timing = _e2e_message(db, "GatewayTiming")
             self.setpoints = [_e2e_message(db, f"ThrusterSetpoint{i}") for i in range(1, m + 1)]
             self.feedback = [_e2e_message(db, f"ThrusterFeedback{i}") for i in range(1, m + 1)]
-            if n_buses > proto.MAX_BUSES:
-                raise DbcError(f"the protocol carries at most {proto.MAX_BUSES} buses, vessel has {n_buses}")
             self.bus_limits = [_e2e_message(db, f"BusPowerLimit{j}") for j in range(1, n_buses + 1)]
             self.bus_power = [_e2e_message(db, f"BusPower{j}") for j in range(1, n_buses + 1)]
         except DbcError as exc:
@@ -321,6 +327,11 @@ class Codec:
         self.tx_ids = {e.frame_id for e in [self.status, self.diag, self.slack, self.timing, *self.setpoints,
                                             *self.bus_power]}
         self.counters: dict[int, CounterCheck] = {fid: CounterCheck() for fid in self.rx}
+        # Data ID by frame ID of every message, received and sent (each the table's, so distinct): also the SecOC
+        # data IDs (secoc.py).
+        every = [self.tau, self.status, self.diag, self.slack, self.timing, *self.setpoints, *self.feedback,
+                 *self.bus_limits, *self.bus_power]
+        self.data_ids: dict[int, int] = {e.frame_id: e.data_id for e in every}
 
     @classmethod
     def load(cls, path: str | Path, m: int, n_buses: int = 0) -> Codec:

@@ -1,9 +1,9 @@
 """The gateway's CAN protocol, written as a DBC file (`models/can/thrustalloc.dbc` is this module's output).
 
 Every frame is 8 bytes, Intel byte order, and protected like AUTOSAR E2E profile 2: byte 0 is a CRC-8
-(polynomial 0x2F) over bytes 1..7 and the message's data ID (DBC attribute `E2E_DataID`), the low nibble
-of byte 1 is a 4-bit alive counter. Generating the file keeps the eight per-thruster messages identical
-and lets a vessel with wider limits get its own DBC (`thrustalloc-gateway gen-dbc`).
+(polynomial 0x2F) over bytes 1..7 and the message's data ID (DBC attribute `E2E_DataID`, from `DATA_IDS`),
+the low nibble of byte 1 is a 4-bit alive counter. Generating the file keeps the eight per-thruster
+messages identical and lets a vessel with wider limits get its own DBC (`thrustalloc-gateway gen-dbc`).
 """
 
 from __future__ import annotations
@@ -23,6 +23,71 @@ SETPOINT_BASE = 0x200  # + thruster number (1-based)
 FEEDBACK_BASE = 0x280
 BUS_LIMIT_BASE = 0x300  # + bus number (1-based): available power and bus fault, from the power management
 BUS_POWER_BASE = 0x380  # + bus number: the power the allocation draws from the bus, to the DP and the PMS
+
+# The one table of data IDs, by message name: the E2E_DataID the DBC carries for each message (inside its
+# CRC) and the SecOC data ID of the authenticated mode (inside its MAC, secoc.py). They are distinct, so a
+# frame copied onto another message's ID fails that ID's CRC: with the same payload, CRC-8H2F gives distinct
+# data IDs distinct CRCs. A table and not a formula: (frame_id * 7 + 0x35) & 0xFF gave IDs 0x100 apart the
+# same data ID, so a ThrusterSetpoint<j> read as a valid BusPowerLimit<j> (issue 18). It covers MAX_THRUSTERS
+# thrusters and MAX_BUSES buses; more need new rows here (and new frame IDs), never reused values. 0 (the DBC's
+# default for a message without the attribute) is not used.
+DATA_IDS: dict[str, int] = {
+    "TauCommand": 0x01,
+    "GatewayStatus": 0x02,
+    "GatewayDiag": 0x03,
+    "GatewaySlack": 0x04,
+    "GatewayTiming": 0x05,
+    "ThrusterSetpoint1": 0x11,
+    "ThrusterSetpoint2": 0x12,
+    "ThrusterSetpoint3": 0x13,
+    "ThrusterSetpoint4": 0x14,
+    "ThrusterSetpoint5": 0x15,
+    "ThrusterSetpoint6": 0x16,
+    "ThrusterSetpoint7": 0x17,
+    "ThrusterSetpoint8": 0x18,
+    "ThrusterFeedback1": 0x21,
+    "ThrusterFeedback2": 0x22,
+    "ThrusterFeedback3": 0x23,
+    "ThrusterFeedback4": 0x24,
+    "ThrusterFeedback5": 0x25,
+    "ThrusterFeedback6": 0x26,
+    "ThrusterFeedback7": 0x27,
+    "ThrusterFeedback8": 0x28,
+    "BusPowerLimit1": 0x31,
+    "BusPowerLimit2": 0x32,
+    "BusPowerLimit3": 0x33,
+    "BusPowerLimit4": 0x34,
+    "BusPower1": 0x41,
+    "BusPower2": 0x42,
+    "BusPower3": 0x43,
+    "BusPower4": 0x44,
+}
+
+
+def data_id(name: str) -> int:
+    """The data ID of a protocol message (`DATA_IDS`); ValueError, in one line, for a message the table does not
+    cover."""
+    try:
+        return DATA_IDS[name]
+    except KeyError:
+        raise ValueError(
+            f"no data ID for message {name!r}: the protocol's table (thrustalloc_gateway.dbc.DATA_IDS) covers "
+            f"{MAX_THRUSTERS} thrusters and {MAX_BUSES} buses"
+        ) from None
+
+
+def check_data_ids(names: list[str]) -> None:
+    """ValueError (one line) unless every message has a data ID and no two share one."""
+    seen: dict[int, str] = {}
+    for name in names:
+        did = data_id(name)
+        if did in seen:
+            raise ValueError(f"messages {seen[did]} and {name} share data ID {did}: one would pass as the other")
+        seen[did] = name
+
+
+check_data_ids(list(DATA_IDS))  # an edit that reuses a value fails at import, not on the bus
+
 
 class GatewayState(enum.IntEnum):
     """GatewayStatus.State: the one table of the gateway's states (the DBC's VAL_ table is made from it)."""
@@ -76,10 +141,12 @@ def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None, n_buses:
     """The protocol's DBC text for n_thrusters thrusters and n_buses buses with these signal scales; ValueError for
     counts outside the protocol's."""
     s = s or Scales()
+    # The data ID table's rows: a count beyond them is refused here, never given a colliding data ID.
     if not 1 <= n_thrusters <= MAX_THRUSTERS:
-        raise ValueError(f"n_thrusters must be in 1..{MAX_THRUSTERS}, got {n_thrusters}")
+        raise ValueError(f"n_thrusters must be in 1..{MAX_THRUSTERS} (the protocol's data IDs, dbc.DATA_IDS), "
+                         f"got {n_thrusters}")
     if not 0 <= n_buses <= MAX_BUSES:
-        raise ValueError(f"n_buses must be in 0..{MAX_BUSES}, got {n_buses}")
+        raise ValueError(f"n_buses must be in 0..{MAX_BUSES} (the protocol's data IDs, dbc.DATA_IDS), got {n_buses}")
     fr, mr, tr, ar = s.force_range, s.moment_range, s.thrust_range, s.azimuth_range
     out = ['VERSION "thrustalloc-gateway 1"', "", "NS_ :", "", "BS_:", "", "BU_: DP GW THR PMS", ""]
     msgs: list[tuple[int, str, str, list[str], str]] = []
@@ -232,9 +299,9 @@ def generate(n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None, n_buses:
         out.append(f'CM_ SG_ {SETPOINT_BASE + i} Azimuth "{AZIMUTH_COMMENT}";')
     out.append('BA_DEF_ BO_ "E2E_DataID" INT 0 255;')
     out.append('BA_DEF_DEF_ "E2E_DataID" 0;')
-    for fid, *_ in msgs:
-        # Distinct data IDs: a frame copied onto another ID fails its CRC.
-        out.append(f'BA_ "E2E_DataID" BO_ {fid} {(fid * 7 + 0x35) & 0xFF};')
+    check_data_ids([name for _, name, *_ in msgs])
+    for fid, name, *_ in msgs:
+        out.append(f'BA_ "E2E_DataID" BO_ {fid} {data_id(name)};')
     choices = " ".join(f'{int(st)} "{st.name}"' for st in GatewayState)
     out.append(f"VAL_ {STATUS_ID} State {choices} ;")
     return "\n".join(out) + "\n"
@@ -246,11 +313,16 @@ FD_FRAME_FORMAT = 14  # VFrameFormat "StandardCAN_FD"
 
 
 def generate_fd(
-    n_thrusters: int = MAX_THRUSTERS, s: Scales | None = None, fv_trunc_bits: int = 56, mac_trunc_bits: int = 64
+    n_thrusters: int = MAX_THRUSTERS,
+    s: Scales | None = None,
+    fv_trunc_bits: int = 56,
+    mac_trunc_bits: int = 64,
+    n_buses: int = MAX_BUSES,
 ) -> str:
     """The protocol of `generate()` as secured CAN FD frames (secoc.py's layout): bytes 0..7 are the classic
     frame bit for bit, then `<prefix>_KeyID` (byte 8), `<prefix>_Freshness` (truncated freshness value) and
-    `<prefix>_MAC` (truncated MAC), both big-endian; attributes `SecOC_DataID` (= the frame ID),
+    `<prefix>_MAC` (truncated MAC), both big-endian; attributes `SecOC_DataID` (the message's `DATA_IDS` entry,
+    as its `E2E_DataID`),
     `SecOC_FreshnessValueTruncLength` and `SecOC_AuthInfoTruncLength` in bits. For the peers and tools
     (cantools, CANdb++): the gateway itself still reads the classic DBC for the payload."""
     if fv_trunc_bits % 8 or not 8 <= fv_trunc_bits <= 64 or mac_trunc_bits % 8 or not 32 <= mac_trunc_bits <= 64:
@@ -261,7 +333,7 @@ def generate_fd(
     if length not in (12, 16, 20, 24, 32, 48, 64):
         raise ValueError(f"a secured frame of {length} bytes is not a CAN FD data length")
     out: list[str] = []
-    fids: list[int] = []
+    fids: list[tuple[int, str]] = []
     block: list[str] = []
 
     def flush() -> None:
@@ -284,12 +356,12 @@ def generate_fd(
         )
         block.clear()
 
-    for line in generate(n_thrusters, s).splitlines():
+    for line in generate(n_thrusters, s, n_buses).splitlines():
         if line.startswith("BO_ "):
             flush()
             fid_s, rest = line[4:].split(" ", 1)
             name, tx = rest.split(": 8 ")
-            fids.append(int(fid_s))
+            fids.append((int(fid_s), name))
             block.append(f"BO_ {fid_s} {name}: {length} {tx}")
         elif line.startswith(" SG_ ") and block:
             block.append(line)
@@ -314,9 +386,9 @@ def generate_fd(
         'BA_DEF_DEF_ "SecOC_AuthInfoTruncLength" 0;',
     ]
     values = ['BA_ "BusType" "CAN FD";']
-    for fid in fids:
+    for fid, name in fids:
         values.append(f'BA_ "VFrameFormat" BO_ {fid} {FD_FRAME_FORMAT};')
-        values.append(f'BA_ "SecOC_DataID" BO_ {fid} {fid};')
+        values.append(f'BA_ "SecOC_DataID" BO_ {fid} {data_id(name)};')
         values.append(f'BA_ "SecOC_FreshnessValueTruncLength" BO_ {fid} {fv_trunc_bits};')
         values.append(f'BA_ "SecOC_AuthInfoTruncLength" BO_ {fid} {mac_trunc_bits};')
     # DBC order: definitions, their defaults, attribute values, then value tables.

@@ -14,8 +14,9 @@ What is taken from AUTOSAR SecOC (SWS SecureOnboardCommunication, doc 654; PRS S
 - The secured I-PDU is the authentic I-PDU followed by the truncated freshness value and the truncated
   authenticator (MAC); the freshness value is used for the MAC whether or not (or how much of) it is sent.
 - DataToAuthenticator = Data Identifier (16 bits, `SecOCDataId`) | authentic I-PDU | *complete* freshness
-  value. The data ID here is the frame's CAN ID (the FD DBC's `SecOC_DataID` attribute), so a frame copied
-  onto another ID fails its MAC, as its E2E CRC does.
+  value. The data ID here is the message's entry in the one table of data IDs (`dbc.DATA_IDS`, the same
+  number as its E2E data ID; the FD DBC's `SecOC_DataID` attribute, `Codec.data_ids`), distinct for every
+  message, so a frame copied onto another ID fails its MAC, as its E2E CRC does.
 - The MAC is truncated to its most significant bits (`SecOCAuthInfoTruncLength`), the freshness value to
   its least significant bits (`SecOCFreshnessValueTruncLength`).
 - The receiver reconstructs the complete freshness value from the truncated one and its latest accepted
@@ -42,8 +43,8 @@ without a freshness manager's synchronisation messages - a receiver that misses 
 consecutive frames of an ID cannot follow again (every later frame is `bad_mac`). Narrow profiles are
 for tests and classic-SecOC-like peers, not this gateway's default. One state file per process.
 
-Freshness (one counter per data ID = frame ID)
-----------------------------------------------
+Freshness (one counter per frame ID)
+------------------------------------
 *Transmitter.* The 64-bit counter increases by one per frame and never repeats, across restarts:
 
 1. A *lease* is kept in a state file (`FreshnessStore`): before a value is used, a reservation above it
@@ -422,8 +423,8 @@ class _Rx:
 
 
 class Authenticator:
-    """Protects and verifies secured frames for a set of CAN IDs (`frame_ids`: the IDs, whose SecOC data
-    ID is then the frame ID itself, or a mapping frame ID -> 16-bit data ID).
+    """Protects and verifies secured frames for a set of CAN IDs (`frame_ids`: a mapping frame ID -> 16-bit
+    SecOC data ID, for the protocol `Codec.data_ids`; or just the IDs, each its own data ID, for tests).
 
     `store` persists freshness (see the module docstring); `None` keeps it in memory only - for tests
     and benchmarks, or a receive-only node that accepts trust on first use after its restart.
@@ -448,9 +449,13 @@ class Authenticator:
             data_ids = {int(k): int(v) for k, v in frame_ids.items()}
         else:
             data_ids = {int(f): int(f) for f in frame_ids}
+        by_data_id: dict[int, int] = {}
         for fid, did in data_ids.items():
             if not 0 <= did <= 0xFFFF:
                 raise SecOCError(f"frame 0x{fid:X}: SecOC data ID {did} does not fit 16 bits")
+            if did in by_data_id:  # a frame of one ID would be authentic on the other
+                raise SecOCError(f"frames 0x{by_data_id[did]:X} and 0x{fid:X} share SecOC data ID {did}")
+            by_data_id[did] = fid
         fv_mod = 1 << p.fv_trunc_bits
         if block is None:
             block = 1 << 16 if p.clock_seeded else max(1, fv_mod // 4)
@@ -751,7 +756,7 @@ def bench(n: int = 20000, profile: Profile | None = None, codec: Codec | None = 
 def _bench_codec(codec: Codec, keys: KeyRing, n: int, clock: Callable[[], int]) -> dict[str, list[int]]:
     e2e = codec.tau
     fid = e2e.frame_id
-    ids = list(codec.rx)
+    ids = {fid: did for fid, did in codec.data_ids.items() if fid in codec.rx}
     dp = AuthenticatedCodec(codec, Authenticator(keys, ids))
     gw = AuthenticatedCodec(codec, Authenticator(keys, ids))
     out: dict[str, list[int]] = {k: [] for k in ("plain_encode_us", "plain_decode_us", "auth_encode_us",
