@@ -47,7 +47,7 @@ OPTIONAL = ("pythonfmu", "fmpy", "matplotlib", "dask", "distributed", "can", "ca
 # (subcommand, module, the install extra that brings what it needs)
 TOOLS = (("paper", "paper", "paper"), ("bench", "bench", "fmu"), ("build-fmu", "fmu_build", "fmu"),
          ("optimality", "optimality", "all"), ("capability", "capability", "capability"),
-         ("generator-trip", "trip", "paper"))
+         ("generator-trip", "trip", "paper"), ("fuzz", "fuzz", "all"))
 
 
 def _needs(name: str, missing: str, extra: str) -> Callable[[argparse.Namespace], int]:
