@@ -15,6 +15,7 @@ from pathlib import Path
 import can
 import numpy as np
 import pytest
+from conftest import frame
 from gateway_rig import GatewayBehaviour, Rig, assert_tracks, sway_reversals
 
 from thrustalloc.vessel import Vessel, load_vessel
@@ -360,3 +361,56 @@ def test_a_thruster_that_is_not_ready_is_out_of_the_allocation() -> None:
         rig.peer.send_feedback(2, False, ready=True)
         rig.drive(tau, 3)
         assert rig.peer.thrusts_azimuths()[0][2] > 0
+
+
+# --- the step after a (re)start ----------------------------------------------------------------------------
+
+
+class _Recording(LibraryStepper):
+    """The library allocator, recording the step size of every step."""
+
+    def __init__(self, vessel: Vessel) -> None:
+        super().__init__(vessel, T)
+        self.dts: list[float] = []
+
+    def step(self, tau: np.ndarray, faults: np.ndarray, dt: float, bus_faults: list[bool] | None = None,
+             power_available: list[float] | None = None) -> AllocatorOutput:
+        self.dts.append(dt)
+        return super().step(tau, faults, dt, bus_faults, power_available)
+
+
+@pytest.mark.parametrize("monitored", [False, True])
+def test_the_step_after_a_start_is_the_time_since_the_last_setpoints(monitored: bool) -> None:
+    """A start from the thrusters' feedback (and, with feedback monitored, the restart when a silent thruster reports)
+    steps the allocator by the time since the previous setpoints went out, as any cycle: it used to be a whole period,
+    so a tau-triggered cycle 0.75 T after the previous one turned the azimuths 1.33x faster than their limit. On a
+    clock of the test's: no wall-clock timing."""
+    v = load_vessel()
+    t = [0.0]
+    st = _Recording(v)
+    codec = Codec.load(DEFAULT_DBC, st.m)
+    cfg = GatewayConfig(engine="library", feedback_startup_timeout=0.0 if monitored else 5.0,
+                        feedback_timeout_cycles=3.0 if monitored else 0.0)
+    link = BusLink({"interface": "virtual", "channel": f"gwtest{next(_channels)}"})
+    gw = Gateway(cfg, st, codec, make_limits(st, codec), link, T, clock=lambda: t[0])
+    peer = SimulatedNodes(can.Bus(interface="virtual", channel=link.cfg["channel"]), Codec.load(DEFAULT_DBC, st.m))
+    assert link.open()
+    try:
+        gw.handle(peer.tau_frame(1.0e5, 0.0, 0.0), t[0])
+        gw.cycle(t[0], t[0])  # monitored: started at once, every thruster unknown; else STARTING, nothing stepped
+        t[0] = T
+        gw.cycle(t[0], t[0])
+        assert gw.started == monitored
+        t[0] = 1.2 * T
+        n = 1 if monitored else v.m  # the first thruster reports (monitored: a restart), or all of them (the start)
+        for i in range(n):
+            fb = codec.feedback[i].encode({"Fault": 0, "Ready": 1, "ThrustActual": 0.0, "AzimuthActual": 0.1}, 0)
+            gw.handle(frame(codec.feedback[i].frame_id, fb), t[0])
+        gw.handle(peer.tau_frame(1.0e5, 0.0, 0.0), t[0])
+        t[0] = 1.75 * T  # a tau-triggered cycle, min_interval after the previous one
+        gw.cycle(t[0], t[0])
+        assert gw.started
+        assert st.dts[-1] == pytest.approx(0.75 * T)
+    finally:
+        link.close()
+        peer.bus.shutdown()

@@ -295,7 +295,8 @@ class Gateway:
             log.error("allocator start failed, safe state until restart: %s", self.stepper_failed)
         self.started = True
         self.sent_alpha = np.clip(alpha, self.limits.a_lo, self.limits.a_hi)
-        self._last_sent_clock = None
+        # _last_sent_clock stays: the first step is the time since the last setpoints went out (held ones
+        # included), not a whole period, or a cycle soon after them would exceed the rate limits.
 
     # --- one cycle -------------------------------------------------------------------------------------
     def cycle(self, now: float, scheduled: float, final: bool = False) -> None:
