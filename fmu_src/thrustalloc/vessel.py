@@ -215,7 +215,7 @@ class Thruster:
             raise c.fail("forbidden_zones", "the zones leave no allowed azimuth")
         a = self.alpha_init
         turns = (-TWO_PI, 0.0, TWO_PI) if self.full_circle else (0.0,)
-        if not any(lo <= a + turn <= hi for lo, hi in pieces for turn in turns):
+        if not any(lo - ZONE_SNAP <= a + turn <= hi + ZONE_SNAP for lo, hi in pieces for turn in turns):
             raise c.fail("alpha_init", f"must not lie inside a forbidden zone, got {_g(a * DEG)} deg")
 
     def with_parameters(self, **values: float) -> Thruster:
@@ -288,41 +288,58 @@ class Thruster:
             raise c.fail("alpha_init", f"must lie in the sector {sector}, got {_g(self.alpha_init * DEG)} deg")
 
 
+# rad: zone and piece edges closer than this are one edge. Degrees become radians, and a full circle's
+# zones are shifted by whole turns, each with its own rounding: (30, 60) and (60, 85) deg touch, and an
+# azimuth stopped at an edge is at that edge in every turn (zones.py compares with the same tolerance).
+ZONE_SNAP = 1e-9
+
+
 def zone_layout(t: Thruster) -> tuple[list[tuple[float, float]], list[tuple[float, float, float]]]:
     """The azimuth's allowed pieces (closed intervals) and its zones (open intervals, with their allowed
     thrust), sorted. A sector's are within [alpha_min, alpha_max] (a zone may be written in any turn); a
-    full circle's start in [-pi, pi) and may end beyond pi (a piece or zone across 180 deg). Raises
+    full circle's start in [-pi, pi) and may end beyond pi (a piece or zone across 180 deg). Edges within
+    ZONE_SNAP are made one float (zones that touch share it; no piece narrower than that). Raises
     ValueError (one line) for overlapping zones."""
-    excluded: list[tuple[float, float, float, int]] = []
+    excluded: list[list[float]] = []  # [start, end, level, index]
     for j, (lo, hi, level) in enumerate(t.forbidden_zones):
         if t.full_circle:
-            start = math.remainder(lo, TWO_PI)
-            start = start + TWO_PI if start < -math.pi else start - TWO_PI if start >= math.pi else start
-            excluded.append((start, start + hi - lo, level, j))
+            turns = math.floor((lo + math.pi) / TWO_PI)  # whole turns, the same for both ends
+            start, end = lo - turns * TWO_PI, hi - turns * TWO_PI
+            if start >= math.pi:
+                start, end = start - TWO_PI, end - TWO_PI
+            elif start < -math.pi:
+                start, end = start + TWO_PI, end + TWO_PI
+            excluded.append([start, end, level, j])
             continue
         for turn in (-2, -1, 0, 1, 2):
             a, b = lo + turn * TWO_PI, hi + turn * TWO_PI
             a, b = max(a, t.alpha_min), min(b, t.alpha_max)
             if a < b:
-                excluded.append((a, b, level, j))
+                excluded.append([a, b, level, j])
     excluded.sort()
-    wrap = [(a + TWO_PI, b + TWO_PI, lv, j) for a, b, lv, j in excluded[:1]] if t.full_circle else []
-    for (_, b0, _, j0), (a1, _, _, j1) in zip(excluded, excluded[1:] + wrap, strict=False):
-        if a1 < b0:
-            raise ValueError(f"zone {min(j0, j1) + 1} overlaps zone {max(j0, j1) + 1}")
+    n = len(excluded)
+    pairs = n if t.full_circle else n - 1  # a full circle's last zone also meets its first one turn on
+    for k in range(pairs):
+        prev, nxt = excluded[k], excluded[(k + 1) % n]
+        wrap = TWO_PI if k + 1 == n else 0.0
+        gap = nxt[0] + wrap - prev[1]
+        if gap < -ZONE_SNAP:
+            raise ValueError(f"zone {int(min(prev[3], nxt[3])) + 1} overlaps zone {int(max(prev[3], nxt[3])) + 1}")
+        if gap <= ZONE_SNAP:
+            prev[1] = nxt[0] + wrap  # they touch: one edge
     pieces: list[tuple[float, float]] = []
     if t.full_circle:
-        for (_, b0, _, _), (a1, _, _, _) in zip(excluded, excluded[1:] + wrap, strict=False):
+        for k in range(n):
+            b0, a1 = excluded[k][1], excluded[(k + 1) % n][0] + (TWO_PI if k + 1 == n else 0.0)
             if a1 > b0:
-                start = b0 - TWO_PI if b0 >= math.pi else b0
-                pieces.append((start, start + a1 - b0))
+                pieces.append((b0 - TWO_PI, a1 - TWO_PI) if b0 >= math.pi else (b0, a1))
     else:
         edge = t.alpha_min
         for a, b, _, _ in excluded:
-            if a > edge:
+            if a > edge + ZONE_SNAP:
                 pieces.append((edge, a))
             edge = max(edge, b)
-        if t.alpha_max > edge:
+        if t.alpha_max > edge + ZONE_SNAP:
             pieces.append((edge, t.alpha_max))
     return sorted(pieces), [(a, b, lv) for a, b, lv, _ in excluded]
 

@@ -14,9 +14,10 @@ union of closed pieces (vessel.zone_layout), and the feasible set of (u, alpha) 
 - A crossing starts when the per-sample QP has taken the azimuth to the edge of its region (the bound is
   active: it would turn further into the zone) and the force the QP prices (its multipliers lambda of the
   force rows) would be given markedly better elsewhere: with v(a) = lambda' b(a) (how much the thruster's
-  thrust helps pointing at a; its best direction is argmax v, reached the nearer way round), the allowed
-  angle nearest the best direction gains more than CROSS_GAIN of max v over the edge (each weighted by
-  the thrust its region allows, as a fraction of u_max). (v is what
+  thrust helps pointing at a; its best direction is argmax v, reached the nearer way round), the best of
+  the regions' angles nearest the best direction gains more than CROSS_GAIN of max v over the edge (each
+  weighted by the thrust its region allows, as a fraction of u_max: a piece beyond a zone that allows a
+  little thrust can be worth crossing to, though the best direction lies in the zone). (v is what
   reposition_idle uses for idle azimuths, which it turns to the edge; one rule for both.) Waiting for the
   edge keeps a transient's prices from starting a crossing the settled allocation does not want.
 - The crossing turns the azimuth at its rate limit, pinned (the QP allocates the others and the thrust),
@@ -43,7 +44,7 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-from .vessel import TWO_PI, Thruster, zone_layout, zone_regions
+from .vessel import TWO_PI, ZONE_SNAP, Thruster, zone_layout, zone_regions
 
 CROSS_GAIN = 0.25  # a crossing must gain this fraction of max v (see the module docstring)
 EDGE = 1e-6  # rad: an azimuth this close to its region's end is at the zone's edge
@@ -78,11 +79,12 @@ class ZoneMap:
         """The region (lo, hi, thrust level) holding a, shifted by whole turns into a's frame; None inside a
         zone that allows no thrust."""
         turns = (0.0, -TWO_PI, TWO_PI) if self.full else (0.0,)
-        # Pieces in every turn before zones: an edge a piece shares with a zone is the piece's.
+        # Pieces in every turn before zones: an edge a piece shares with a zone is the piece's, to within
+        # ZONE_SNAP (a + turn rounds: an azimuth stopped at an edge must find it in every turn).
         for group in (self._pieces, self._levels):
             for turn in turns:
                 for lo, hi, lv in group:
-                    if lo <= a + turn <= hi:
+                    if lo - ZONE_SNAP <= a + turn <= hi + ZONE_SNAP:
                         return lo - turn, hi - turn, lv
         return None
 
@@ -91,12 +93,13 @@ class ZoneMap:
         return min(level, self.u_max) / self.u_max if self.u_max > 0.0 else 0.0
 
     def level_on_arc(self, a0: float, a1: float) -> float:
-        """The lowest allowed thrust of the zones whose interior the arc between a0 and a1 touches (inf: none)."""
+        """The lowest allowed thrust of the zones whose interior the arc between a0 and a1 touches (inf: none);
+        an arc that reaches no further than ZONE_SNAP into a zone does not touch it (its edge, rounded)."""
         lo_arc, hi_arc = (a0, a1) if a0 <= a1 else (a1, a0)
         level = math.inf
         for turn in self._turns():
             for lo, hi, lv in self.zones:
-                if lo + turn < hi_arc and hi + turn > lo_arc and lv < level:
+                if lo + turn + ZONE_SNAP < hi_arc and hi + turn - ZONE_SNAP > lo_arc and lv < level:
                     level = lv
         return level
 
@@ -106,11 +109,11 @@ class ZoneMap:
         for turn in self._turns():
             for lo, hi, _ in self.zones:
                 lo, hi = lo + turn, hi + turn
-                if lo < a < hi:
+                if lo + ZONE_SNAP < a < hi - ZONE_SNAP:
                     return a
                 dist = (lo - a) if direction > 0 else (a - hi)
-                if 0.0 <= dist < best:
-                    best = dist
+                if -ZONE_SNAP <= dist < best:  # (at the edge, rounded either way: the zone ahead)
+                    best = max(dist, 0.0)
         return a + direction * best if best < math.inf else a
 
     def _zone_length(self, a0: float, a1: float) -> float:
@@ -146,11 +149,16 @@ class ZoneMap:
             # The best direction is reachable without leaving the region, or the azimuth is not yet at the
             # edge the QP pushes it to: the per-sample QP is still on its way (and lambda with it).
             return None
-        target = self.nearest_allowed(best)
-        there = self.region_at(target)
-        cap = self._capacity(there[2]) if there is not None else 0.0
-        gain = (cap * (c * math.cos(target) + d * math.sin(target))
-                - self._capacity(here[2]) * (c * math.cos(local) + d * math.sin(local)))
+        # The target: of every region's angle nearest the best direction, the one where the thrust the region
+        # allows helps most (a piece at u_max beats a zone at its level the best direction lies in).
+        value, target = -math.inf, a
+        for turn in self._turns():
+            for lo, hi, lv in self.regions:
+                p = min(max(best + turn, lo), hi)
+                v = self._capacity(lv) * (c * math.cos(p) + d * math.sin(p))
+                if v > value:
+                    value, target = v, p
+        gain = value - self._capacity(here[2]) * (c * math.cos(local) + d * math.sin(local))
         if gain < CROSS_GAIN * r:
             return None
         return self.route(a, target)
@@ -179,7 +187,7 @@ class ZoneMap:
             for turn in self._turns():
                 for lo, hi, _ in self._obstacles:
                     lo, hi = lo + turn, hi + turn
-                    if lo < p < hi:
+                    if lo + ZONE_SNAP < p < hi - ZONE_SNAP:
                         p = hi if direction > 0 else lo
                         moved = True
             if not moved:
