@@ -60,6 +60,12 @@ _STATUS = [Status(i) for i in range(256)]  # every combination, looked up rather
 # while the limit binds the linearised power row leaves the bus 0.1-0.3 % below it (the power is convex
 # in u, so the step is scaled back onto the limit from above and the next QP stops short of it).
 POWER_LIMITED_FRACTION = 1e-2
+# Liveness (Allocator._watch_stall): an allocation still for STALL_SAMPLES while the command is not met
+# re-arms the one-crossing-per-command rule and restarts the global search, at most MAX_REARMS times a command.
+STALL_SAMPLES = 20
+MAX_REARMS = 3
+STILL = 1e-9  # a sample moved no thrust by more than this of the largest thrust range, no azimuth by this [rad]
+_NO_STALL = (0.0, 0.0, math.nan, math.nan, math.nan)
 _NO_BUSES = np.zeros(0)
 _NO_BUSES.flags.writeable = False
 
@@ -96,6 +102,9 @@ class AllocatorState:
     # Forbidden zones (zones.py): per thruster the crossing in progress (direction +-1, 0: none; target
     # [rad]) and the command when its last crossing started (3 values, NaN: none).
     crossing: Array | None = None  # (5m,); None: none
+    # Liveness (Allocator._watch_stall): samples still and unmet, re-arms for this command, and the command
+    # they count for (3 values, NaN: none).
+    liveness: Array | None = None  # (5,); None: none
 
     def copy(self) -> AllocatorState:
         """A deep copy (no array shared with this state)."""
@@ -103,6 +112,7 @@ class AllocatorState:
             self.alpha.copy(), self.u.copy(), self.tau_command.copy(),
             None if self.lam is None else self.lam.copy(), None if self.search is None else self.search.copy(),
             None if self.crossing is None else self.crossing.copy(),
+            None if self.liveness is None else self.liveness.copy(),
         )
 
     def to_bytes(self) -> bytes:
@@ -111,8 +121,9 @@ class AllocatorState:
         lam = np.zeros(3) if self.lam is None else self.lam
         search = np.array(SearchState().to_list(m)) if self.search is None else self.search
         crossing = np.tile([0.0, 0.0, np.nan, np.nan, np.nan], m) if self.crossing is None else self.crossing
-        values = np.concatenate([self.alpha, self.u, self.tau_command, lam, crossing, search]).astype("<f8")
-        return struct.pack("<4sI", b"TAS5", m) + values.tobytes()
+        liveness = np.array(_NO_STALL) if self.liveness is None else self.liveness
+        values = np.concatenate([self.alpha, self.u, self.tau_command, lam, crossing, liveness, search]).astype("<f8")
+        return struct.pack("<4sI", b"TAS6", m) + values.tobytes()
 
     @classmethod
     def from_bytes(cls, data: bytes) -> AllocatorState:
@@ -120,11 +131,11 @@ class AllocatorState:
         if len(data) < 8:
             raise ValueError(f"not a thrust-allocator state: {len(data)} bytes")
         magic, m = struct.unpack_from("<4sI", data)
-        if magic != b"TAS5" or m > 10_000 or len(data) != 8 + 8 * (7 * m + 6 + SearchState.size(m)):
+        if magic != b"TAS6" or m > 10_000 or len(data) != 8 + 8 * (7 * m + 11 + SearchState.size(m)):
             raise ValueError("not a thrust-allocator state (or one from another version)")
         v = np.frombuffer(data, dtype="<f8", offset=8).astype(float)
         return cls(v[:m].copy(), v[m : 2 * m].copy(), v[2 * m : 2 * m + 3].copy(), v[2 * m + 3 : 2 * m + 6].copy(),
-                   v[7 * m + 6 :].copy(), v[2 * m + 6 : 7 * m + 6].copy())
+                   v[7 * m + 11 :].copy(), v[2 * m + 6 : 7 * m + 6].copy(), v[7 * m + 6 : 7 * m + 11].copy())
 
 
 class Allocator:
@@ -220,7 +231,9 @@ class Allocator:
     def _set(
         self, z: list[float], tau: list[float], lam: list[float], search: SearchState,
         crossing: list[Crossing | None] | None = None, cross_tau: list[list[float] | None] | None = None,
+        stall: list[float] | None = None,
     ) -> None:
+        self._stall = list(_NO_STALL) if stall is None else stall
         self._crossing = crossing if crossing is not None else [None] * self._m
         self._cross_tau = cross_tau if cross_tau is not None else [None] * self._m
         self._z = z
@@ -241,7 +254,7 @@ class Allocator:
             if ct is not None:
                 crossing[5 * i + 2 : 5 * i + 5] = ct
         return AllocatorState(np.array(self._z[m:]), np.array(self._z[:m]), np.array(self._tau), np.array(self._lam),
-                              np.array(self._search_state.to_list(m)), np.array(crossing))
+                              np.array(self._search_state.to_list(m)), np.array(crossing), np.array(self._stall))
 
     def get_state(self) -> AllocatorState:
         """The same as `state` (a snapshot), for callers that expect a getter."""
@@ -279,7 +292,13 @@ class Allocator:
                         crossing[i] = Crossing(int(c[5 * i]), float(c[5 * i + 1]))
                     if np.isfinite(c[5 * i + 2 : 5 * i + 5]).all():
                         cross_tau[i] = c[5 * i + 2 : 5 * i + 5].tolist()
-        self._set(z, state.tau_command.astype(float).tolist(), lam.tolist(), search, crossing, cross_tau)
+        stall: list[float] | None = None
+        if state.liveness is not None:
+            live = np.asarray(state.liveness, float).reshape(-1)
+            if live.shape != (5,) or not (np.isfinite(live[:2]).all() and (live[:2] >= 0).all()):
+                raise ValueError("state.liveness must be 5 numbers (still samples, re-arms >= 0, command)")
+            stall = live.tolist()
+        self._set(z, state.tau_command.astype(float).tolist(), lam.tolist(), search, crossing, cross_tau, stall)
 
     @property
     def weights(self) -> Weights:
@@ -342,12 +361,26 @@ class Allocator:
         return bounds
 
     def _power_bounds(self, bounds: SampleBounds, power: list[float]) -> None:
-        """Fast load reduction: a bus whose thrusters now draw more than its available power P may lower
-        their thrusts at once to c u (c = (P / W_bus)^(2/3): within P), overriding the thrust-rate limits and
-        a must-run u_min as a fault does; and no thruster may exceed what P alone can feed,
-        |u| <= (P / k)^(2/3) (P = 0: zero thrust at once). The QP's power row and the recovery do the rest."""
+        """The buses' power limits in this sample's box, which the recovery's projection onto P keeps (sqp.power_cap).
+
+        Order of precedence where limits conflict (one rule, here): a fault, then the magnitude limits
+        (u_min, u_max: a must-run thruster never goes below u_min), the sectors and the zones, then the
+        thrust and azimuth rates, then a bus's available power P. So:
+        - A bus whose thrusters could still draw their previous thrusts (clipped into the box) within P keeps
+          every rate limit: those thrusts are in the box and within P, so the recovery's projection onto the
+          box's points within P always has a point to go to.
+        - Fast load reduction: a bus that cannot (P fell, a fault cleared, a must-run restarted) may lower its
+          thrusts at once, and only lower them: to the previous thrusts scaled by c = (P/W)^(2/3)
+          (within P: W is homogeneous of degree 3/2), each kept within its magnitude limits, and the box's
+          rate bound toward zero is lifted to it. A must-run floor that alone exceeds P is kept (magnitude
+          before power): the bus then draws its floor, the least it can, and POWER_LIMITED is set.
+        - No thruster may exceed what P alone could feed, |u| <= (P/k)^(2/3), where that is not below its
+          magnitude floor (the QP sees this bound; the reduced thrusts already meet it)."""
         bounds.power = power
-        z, lo, hi, kb = self._z, bounds.lo, bounds.hi, self._k_both
+        m, z, lo, hi, kb = self._m, self._z, bounds.lo, bounds.hi, self._k_both
+        # The previous thrusts clipped into the box (reduced where a bus cannot feed them): a point of the
+        # box within every P, which the bounds below must keep.
+        anchor = [min(max(z[i], lo[i]), hi[i]) for i in range(m)]
         free_lo, free_hi = bounds.u_lo_free, bounds.u_hi_free
         if free_lo is not None and free_hi is not None:
             free_lo, free_hi = list(free_lo), list(free_hi)
@@ -356,34 +389,66 @@ class Allocator:
                 continue
             w = 0.0
             for i in members:
-                w += thruster_power(z[i], kb[i])
-            c = ((p / w) ** (2.0 / 3.0) if p > 0.0 else 0.0) if w > p else 1.0
+                w += thruster_power(anchor[i], kb[i])
+            if w > p:
+                self._load_reduction(members, anchor, p, lo, hi)
+                bounds.contain_state = False
             p23 = p ** (2.0 / 3.0)
             for i in members:
                 if lo[i] >= hi[i] and lo[i] == 0.0:
                     continue  # faulted (or pinned at zero): nothing to limit
-                zi = z[i]
-                if c < 1.0:
-                    if zi > 0.0:
-                        lo[i] = min(lo[i], c * zi)
-                    elif zi < 0.0:
-                        hi[i] = max(hi[i], c * zi)
-                    bounds.contain_state = False
-                cap_hi = p23 * self._cap[i][0]
-                cap_lo = -p23 * self._cap[i][1]
+                floor_hi = self._z_min[i] if self._z_min[i] > 0.0 else 0.0
+                floor_lo = self._z_max[i] if self._z_max[i] < 0.0 else 0.0
+                cap_hi = max(p23 * self._cap[i][0], floor_hi, anchor[i])
+                cap_lo = min(-p23 * self._cap[i][1], floor_lo, anchor[i])
                 if hi[i] > cap_hi:
                     hi[i] = cap_hi
-                    lo[i] = min(lo[i], cap_hi)
                     bounds.contain_state = False
                 if lo[i] < cap_lo:
                     lo[i] = cap_lo
-                    hi[i] = max(hi[i], cap_lo)
                     bounds.contain_state = False
                 if free_lo is not None and free_hi is not None:
-                    free_hi[i] = min(free_hi[i], cap_hi)
+                    free_hi[i] = min(free_hi[i], max(cap_hi, free_lo[i]))
                     free_lo[i] = min(max(free_lo[i], cap_lo), free_hi[i])
         if free_lo is not None and free_hi is not None:
             bounds.u_lo_free, bounds.u_hi_free = free_lo, free_hi
+
+    def _load_reduction(self, members: list[int], anchor: list[float], p: float, lo: list[float],
+                        hi: list[float]) -> None:
+        """Fast load reduction of one bus (see _power_bounds): its anchor thrusts scaled toward zero until the
+        bus draws p, those that reach a magnitude floor held there and the others scaled further; the box's
+        bound toward zero lifted to the anchor (only lowering |u|: no other bound moves)."""
+        kb, z_min, z_max = self._k_both, self._z_min, self._z_max
+        scaled = [i for i in members if anchor[i] != 0.0]
+        for _ in range(len(members) + 1):
+            fixed = w_free = 0.0
+            for i in members:
+                wi = thruster_power(anchor[i], kb[i])
+                if i in scaled:
+                    w_free += wi
+                else:
+                    fixed += wi
+            if w_free <= 0.0:
+                break
+            c = ((p - fixed) / w_free) ** (2.0 / 3.0) if p > fixed else 0.0
+            if c >= 1.0:
+                break
+            floored = []
+            for i in scaled:
+                v = c * anchor[i]
+                floor = z_min[i] if z_min[i] > 0.0 else z_max[i] if z_max[i] < 0.0 else 0.0
+                if (anchor[i] > 0.0 and v < floor) or (anchor[i] < 0.0 and v > floor):
+                    v = floor
+                    floored.append(i)
+                anchor[i] = v
+            if not floored:
+                break
+            scaled = [i for i in scaled if i not in floored]
+        for i in members:
+            if anchor[i] < lo[i]:
+                lo[i] = anchor[i]
+            elif anchor[i] > hi[i]:
+                hi[i] = anchor[i]
 
     def _power(self, power_available: ArrayLike | None) -> list[float] | None:
         """Available power per bus [W] for this sample (default: the vessel file's), or None when no bus has a
@@ -507,6 +572,9 @@ class Allocator:
         free_hi = bounds.u_hi_free
         moved = False
         healthy = bounds.healthy
+        # The prices lam are the previous sample's QP's: for a command that has just changed they price the
+        # old one, and a crossing started on them can go the wrong way. Crossings wait for a sample of this one.
+        settled = not any(abs(a - b) > lim for a, b, lim in zip(tau, self._tau, self._cross_change, strict=False))
         for i, zm in enumerate(self._zones):
             if zm is None or (healthy is not None and not healthy[i]):
                 continue  # no zones, or faulted: it holds its azimuth (a crossing waits)
@@ -514,12 +582,13 @@ class Allocator:
             cr = self._crossing[i]
             region = zm.region_at(a0) if cr is None else None
             last = self._cross_tau[i]
-            if cr is None and (region is None or last is None or any(
+            if cr is None and (region is None or settled and (last is None or any(
                 abs(a - b) > lim for a, b, lim in zip(tau, last, self._cross_change, strict=False)
-            )):
+            ))):
                 # One crossing per command: the next needs a material change of the command (or the azimuth
-                # is inside a zone and leaves it), so a constant command cannot make a thruster cross to
-                # and fro (its thrust, reduced while crossing, moves the prices that started the crossing).
+                # is inside a zone and leaves it, or the allocation stalls: _watch_stall), so a constant
+                # command cannot make a thruster cross to and fro (its thrust, reduced while crossing, moves
+                # the prices that started the crossing).
                 cr = zm.plan(a0, lam, region)
                 if cr is not None:
                     self._crossing[i] = cr
@@ -570,6 +639,37 @@ class Allocator:
             if (new - target) * d >= 0.0:
                 self._crossing[i] = None  # arrived: the next sample it is in the target region
         return z, bounds, moved
+
+    def _watch_stall(self, tau: list[float], unmet: bool, z_new: list[float], healthy: tuple[bool, ...] | None,
+                     lam: list[float]) -> None:
+        """Liveness: a command not met while the allocation stands still for STALL_SAMPLES is a stall (an
+        azimuth on the wrong side of a zone, which the one-crossing-per-command rule keeps there, or a
+        search that rested too early). Decision: the one-crossing rule is re-armed, so that a crossing is
+        decided again on this command's own prices at rest (zones.plan: the azimuth at its region's edge,
+        and a marked gain), and the global search, if it has rested, starts again from here (its
+        quasi-random starts continue: it looks elsewhere); at most MAX_REARMS times per
+        command (per material change of it, allocator.CROSS_COMMAND_CHANGE), so an unattainable command
+        cannot make the azimuths wander for ever."""
+        st = self._stall
+        if math.isnan(st[2]) or any(abs(a - b) > lim for a, b, lim in zip(tau, st[2:], self._cross_change,
+                                                                          strict=False)):
+            st[0], st[1], st[2:] = 0.0, 0.0, list(tau)
+        s = self._search_state
+        still = unmet and (self._search is None or (s.start < 0 and s.target is None))  # (the search may yet help)
+        if still:
+            scale = STILL * self._u_scale
+            m = self._m
+            for i, (a, b) in enumerate(zip(z_new, self._z, strict=True)):
+                if abs(a - b) > (scale if i < m else STILL):
+                    still = False
+                    break
+        st[0] = st[0] + 1.0 if still else 0.0
+        if st[0] < STALL_SAMPLES or st[1] >= MAX_REARMS:
+            return
+        st[0], st[1] = 0.0, st[1] + 1.0
+        self._cross_tau = [None] * self._m
+        if self._search is not None:
+            self._search.begin(self._search_state, tau, healthy, z_new, lam)
 
     def qp(
         self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None,
@@ -622,7 +722,7 @@ class Allocator:
         if search is not None:
             if search.changed(self._search_state, t, bounds.healthy):
                 search.begin(self._search_state, t, bounds.healthy, z_k, lam)
-            if self._search_state.target is not None:
+            if self._search_state.target is not None and not search.migration_done(self._search_state, dt):
                 z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state, t)
                 if moved:
                     status |= _MIGRATING
@@ -666,6 +766,8 @@ class Allocator:
                 for w, p, mem in zip(per_bus, available, self._bus_members, strict=False)
             ):
                 status |= _POWER_LIMITED
+        if self._zones is not None or search is not None:
+            self._watch_stall(t, bool(status & _SATURATED), z_k, bounds.healthy, lam)
         self._z, self._tau, self._lin, self._lam = z_k, t, lin, lam
         if search is not None:
             search.advance(self._search_state, z_k, dt)

@@ -58,6 +58,7 @@ ROUNDS = 8  # rounds per command: then the search rests until the command or the
 ITERATIONS_PER_SECOND = 40.0  # local iterations per second of allocation time (4 a sample at 10 Hz)
 MAX_ITERATIONS_PER_SAMPLE = 4  # and never more in one sample (a slow rate, a long step)
 MIGRATE_GAIN = 0.005  # a target must be this much better (relative) than the current local minimum
+MIGRATION_BUDGET = 1.5  # a migration is abandoned after this many times the longest whole turn takes (s)
 COMMAND_CHANGE = 0.02  # relative change of the command that makes it new (see `changed`)
 ARRIVED = 1e-9  # rad: a migrating azimuth this close to its target has arrived
 PROXIMAL = 1e-2  # the static solve's azimuth weight, relative to Omega
@@ -106,12 +107,13 @@ class SearchState:
     rounds: int = 0  # rounds completed for the current command
     target: list[float] | None = None  # azimuths the allocator is migrating to
     credit: float = 0.0  # iterations earned (ITERATIONS_PER_SECOND x time) and not yet run, < 1 after a sample
+    migrating: float = 0.0  # seconds spent turning toward the current target (see `migration_done`)
 
     def to_list(self, m: int) -> list[float]:
         """The state as a flat list of SearchState.size(m) floats (NaN for what is unset)."""
         nan = math.nan
         flat = [float(self.start), float(self.iteration), float(self.searches), float(self.rounds), self.local_j,
-                self.best_j, self.radius, self.credit]
+                self.best_j, self.radius, self.credit, self.migrating]
         flat += list(self.tau) if self.tau is not None else [nan] * 3
         flat += [float(h) for h in self.healthy] if self.healthy is not None else [nan] * m
         flat += list(self.z) if self.z else [nan] * (2 * m)
@@ -130,7 +132,7 @@ class SearchState:
         def take(n: int) -> list[float]:
             return [next(it) for _ in range(n)]
 
-        start, iteration, searches, rounds, local_j, best_j, radius, credit = take(8)
+        start, iteration, searches, rounds, local_j, best_j, radius, credit, migrating = take(9)
         tau, healthy, z, lam, best_z, target = take(3), take(m), take(2 * m), take(3), take(2 * m), take(m)
         return cls(
             tau=None if math.isnan(tau[0]) else tau,
@@ -138,13 +140,13 @@ class SearchState:
             start=int(start), iteration=int(iteration), z=[] if math.isnan(z[0]) else z, lam=lam,
             radius=radius, local_j=local_j, best_j=best_j, best_z=[] if math.isnan(best_z[0]) else best_z,
             searches=int(searches), rounds=int(rounds), target=None if math.isnan(target[0]) else target,
-            credit=credit,
+            credit=credit, migrating=migrating,
         )
 
     @staticmethod
     def size(m: int) -> int:
         """The length of the flat list of a search state for m thrusters."""
-        return 8 + 3 + m + 2 * m + 3 + 2 * m + m
+        return 9 + 3 + m + 2 * m + 3 + 2 * m + m
 
 
 class ConfigurationSearch:
@@ -164,6 +166,13 @@ class ConfigurationSearch:
         self._zones = zone_maps(vessel.thrusters)  # each start stays in the region it starts in
         self._flips = [i for i, t in enumerate(vessel.thrusters) if t.forbidden_zones]  # a flip start each
         self.iterations_run = 0  # local iterations this object has run, ever: for tests and benchmarks
+        # The longest any azimuth could need to reach a target: its whole range (a turn on a full circle,
+        # the way round a zone included) at its rate limit; fixed thrusters never migrate.
+        turns = [math.tau if f else float(hi - lo)
+                 for f, lo, hi in zip(full_circle, vessel.alpha_min.tolist(), vessel.alpha_max.tolist(), strict=True)]
+        longest = max((t / r for t, r, a in zip(turns, vessel.azimuth_rate_max.tolist(), self._azimuth, strict=True)
+                       if a and r > 0.0), default=0.0)
+        self.migration_budget = MIGRATION_BUDGET * longest + 10.0 * vessel.sample_time
 
     def set_weights(self, weights: Weights) -> None:
         """Use these weights from now on (the static problem's azimuth term weakened to its proximal anchor)."""
@@ -194,6 +203,18 @@ class ConfigurationSearch:
     def _round(self, s: SearchState, z_now: list[float], lam: list[float]) -> None:
         s.local_j, s.best_j, s.best_z = math.inf, math.inf, []
         self._start(s, 0, z_now, lam)
+
+    def migration_done(self, s: SearchState, dt: float) -> bool:
+        """Count dt toward the migration in progress; True (and the target dropped, the search resting until
+        the command or the faults change) once it has taken longer than any azimuth needs to turn its whole
+        way (MIGRATION_BUDGET times its range at its rate). A migration cannot then run for ever: one whose
+        target a rule keeps out of reach (a zone, a limit, rounding at an edge) is abandoned, and the
+        per-sample SQP goes on from where it is."""
+        s.migrating += dt
+        if s.migrating <= self.migration_budget:
+            return False
+        s.target, s.migrating, s.rounds = None, 0.0, ROUNDS
+        return True
 
     # --- the search itself -----------------------------------------------------------------------------
     def advance(self, s: SearchState, z_now: list[float], dt: float) -> None:
@@ -279,7 +300,7 @@ class ConfigurationSearch:
         lin_now = step.layout.linearise(z_now[m:], s.healthy)
         j_now = step.merit(s.tau, lin_now, z_now[:m], lin_now.alpha)
         if s.best_j < (1.0 - MIGRATE_GAIN) * max(s.local_j, j_now):
-            s.target = s.best_z[m:]
+            s.target, s.migrating = s.best_z[m:], 0.0
 
     def _start(self, s: SearchState, index: int, z_now: list[float], lam: list[float]) -> None:
         """Set up start `index`: 0 the current configuration, 1 the commanded force's direction, then Halton,

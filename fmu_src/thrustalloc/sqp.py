@@ -66,11 +66,15 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
   W_bus(u_k) + W'(u_k)' du <= P, in the QP only when the bus could exceed P within the sample's bounds
   (the largest W over a box is at an end: W is convex and 0 at 0), so a vessel whose limits cannot bind
   solves the plain QP. W is convex, so the row is an outer approximation (and at u_k = 0 no limit at
-  all): the recovery makes the limit exact, scaling the bus's thrusts by (P / W_bus)^(2/3) (W is
-  homogeneous of degree 3/2 on either side of zero) at every trial point of the line search, so phi is
-  compared at points that meet it. Scaling only lowers |u|; the power limit then overrides a thrust
-  decrease-rate limit and a must-run u_min, as a fault does (fast load reduction). When the limit bites
-  the slack takes what is lost, weighted by Q, as for any unattainable command.
+  all): the recovery makes the limit exact, replacing a bus's thrusts that draw more than P by the
+  nearest point of the sample's box that meets it (`project_power`, at every trial point of the line
+  search, so phi is compared at points that meet it). The box holds every magnitude, zone and rate limit,
+  so the power limit breaks none of them: at constant P every thrust-rate limit holds whenever the
+  previous sample met P. Only when the bus cannot feed its previous thrusts (P fell, a fault cleared, a
+  must-run restarted) does the allocator widen the box toward zero thrust ("fast load reduction",
+  allocator._power_bounds, where the order of precedence is written). The row's right-hand side is never
+  below what the box allows, so the QP stays feasible. When the limit bites the slack takes what is lost,
+  weighted by Q, as for any unattainable command.
   The row's curvature belongs in the QP's Hessian (that of the Lagrangian, as in any SQP method): a bus on
   its limit adds mu W''(u_k) to its thrusters' curvature, mu its multiplier. Without it the QP is nearly
   flat along the limit (the power's own curvature against a Q ~1e6 times stiffer), a rounding-level
@@ -87,6 +91,7 @@ Decisions where the paper is silent, loose or not enough for an arbitrary vessel
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -317,34 +322,46 @@ class SqpStep:
             if most <= p:
                 continue
             row = [0.0] * n
+            least = 0.0  # the row's least value over the box: a bus that cannot meet P (a must-run floor)
             for i in members:
                 row[i] = grad_u[i] * s_u[i]
+                g = grad_u[i]
+                least += g * ((lo[i] if g > 0.0 else hi[i]) - u_k[i])
             rows += row
-            rhs.append(p - now)
+            # Never below what the box allows, so the QP stays feasible (the slack is only on the force rows);
+            # the recovery then stops at the anchor, the least power the limits leave (power_cap).
+            rhs.append(p - now if p - now >= least else least + 1e-9 * (abs(least) + p))
         return rows, rhs
 
     def power_cap(
-        self, lin: Linearisation, u: list[float], force_power: tuple[float, float, float, float], power: list[float]
+        self, lin: Linearisation, u: list[float], force_power: tuple[float, float, float, float],
+        bounds: SampleBounds,
     ) -> tuple[list[float], tuple[float, float, float, float]]:
-        """The recovery's power limit: each bus above its available power P gets all its thrusts scaled by
-        c = (P / W_bus)^(2/3), which meets it exactly (W is homogeneous of degree 3/2 on either side of 0).
-        Scaling only lowers |u|: it never breaks an upper limit, a sector or an azimuth rate; it may break a
-        thrust decrease-rate limit or a must-run u_min, which the power limit overrides (as a fault does)."""
-        kb, sqrt = self._k_both, math.sqrt
+        """The recovery's power limit: a bus above its available power P has its thrusts replaced by the
+        nearest point (least squares in u) of the sample's box that meets P (project_power). The box holds
+        every magnitude, zone and rate limit, so none is broken; it always holds such a point when the bus
+        could draw its previous thrusts within P (allocator._power_bounds widens it toward zero when not:
+        fast load reduction). Where even the box's least thrusts exceed P (a must-run floor above P:
+        magnitude before power) they are the answer."""
+        power = bounds.power
+        assert power is not None
+        kb = self._k_both
         scaled = False
+        lo, hi = bounds.lo, bounds.hi
         for members, p in zip(self._bus_members, power, strict=False):
             if p == math.inf:
                 continue
             w = 0.0
             for i in members:
-                ui = u[i]
-                w += kb[i][0] * ui * sqrt(ui) if ui >= 0.0 else -kb[i][1] * ui * sqrt(-ui)
-            if w > p:
-                c = (p / w) ** (2.0 / 3.0) if p > 0.0 else 0.0
-                if not scaled:
-                    u, scaled = list(u), True
-                for i in members:
-                    u[i] *= c
+                w += thruster_power(u[i], kb[i])
+            if w <= p:
+                continue
+            new = project_power([kb[i] for i in members], [u[i] for i in members], [lo[i] for i in members],
+                                [hi[i] for i in members], p)
+            if not scaled:
+                u, scaled = list(u), True
+            for i, v in zip(members, new, strict=True):
+                u[i] = v
         if not scaled:
             return u, force_power
         return u, achieved(lin, u, self._k, self._k_rev)
@@ -470,16 +487,19 @@ class SqpStep:
         """Build, solve, line search. The result always lies inside the sample's bounds."""
         m = self._m
         problem, scaling = self.build(tau, lin, z_k, alpha_prev, bounds, lam)
-        sol = self._solve(problem, scaling, z_k, bounds)
-        if sol.ok:
-            x = sol.x.tolist()
+        sol = _guarded(self._solve, problem, scaling, z_k, bounds)
+        x = sol.x.tolist() if sol.ok else []
+        if sol.ok and _usable(x):
             path = "qp" if sol.exact else "qp_inexact"
         else:
-            other = self.alternate.solve(problem) if self.alternate is not None else sol
-            if other.ok:
-                x, path = other.x.tolist(), "alternate"
+            if sol.ok:  # "solved", but not a number a step can be taken along: a failure like any other
+                sol = QPSolution(sol.x, False, f"{sol.status} (not finite)", sol.iterations)
+            other = _guarded(self.alternate.solve, problem) if self.alternate is not None else sol
+            x = other.x.tolist() if other.ok else []
+            if other.ok and _usable(x):
+                path = "alternate"
             else:
-                x, path = _equality_step(problem, m).tolist(), "fallback"
+                x, path = _fallback_step(problem, m), "fallback"
         s_q = self._s_slack
         # Step d = S x over (u, alpha), the QP's model decrease from x = 0 (where the slack is the whole
         # residual r = b_eq), its slack s_qp and the force rows' multipliers 2 Q s_qp, in one pass.
@@ -520,7 +540,7 @@ class SqpStep:
             planned = [tau_j - (1.0 - t) * r_j - t * s_j for tau_j, r_j, s_j in zip(tau, r, s_qp, strict=False)]
             u_t, force_power = _thrust_correction(lin_t, z[:m], planned, s_u, s_q, lo, hi, k, self._k_rev)
             if bounds.power is not None:
-                u_t, force_power = self.power_cap(lin_t, u_t, force_power, bounds.power)
+                u_t, force_power = self.power_cap(lin_t, u_t, force_power, bounds)
             z[:m] = u_t
             phi = self._merit(tau, lin_t, force_power, alpha_prev)
             # Strict decrease: a step phi cannot tell from rounding is not taken (the point is converged),
@@ -539,7 +559,7 @@ class SqpStep:
         lin_z = self.layout.linearise(z[m:], healthy)
         force_power = achieved(lin_z, z[:m], k, self._k_rev)
         if bounds.power is not None:
-            u_h, force_power = self.power_cap(lin_z, z[:m], force_power, bounds.power)
+            u_h, force_power = self.power_cap(lin_z, z[:m], force_power, bounds)
             z[:m] = u_h
         return StepResult(z, lin_z, sol, "held", new_lam, 0.0, force_power)
 
@@ -563,6 +583,80 @@ def achieved(
 def thruster_power(u: float, k_both: tuple[float, float]) -> float:
     """One thruster's power k |u|^{3/2}, with its reverse coefficient for u < 0."""
     return k_both[0] * u * math.sqrt(u) if u >= 0.0 else -k_both[1] * u * math.sqrt(-u)
+
+
+def project_power(
+    kb: list[tuple[float, float]], v: list[float], lo: list[float], hi: list[float], p: float
+) -> list[float]:
+    """The point of the box [lo, hi] nearest v (least squares) whose power sum k|u|^{3/2} is at most p.
+
+    A convex problem with one constraint: for its multiplier mu each thrust minimises (u - v_i)^2 +
+    mu W_i(u) over [lo_i, hi_i], in closed form (a quadratic in sqrt|u|, then clipped), and the power of
+    that point falls as mu grows, to the box's least thrusts at mu -> inf. mu is bracketed and found by
+    false position (Illinois); the side that meets p is returned, so the bus never draws more than p,
+    unless even the box's least thrusts do (then they are returned: the least power the limits allow)."""
+    least = [0.0 if a <= 0.0 <= b else a if a > 0.0 else b for a, b in zip(lo, hi, strict=False)]
+    if _power_of(kb, least) >= p:
+        return least
+    grad2 = 0.0
+    for (k, kr), vi in zip(kb, v, strict=False):
+        g = 1.5 * (k if vi >= 0.0 else kr) * math.sqrt(abs(vi))
+        grad2 += g * g
+    w_v = _power_of(kb, v)
+    mu_lo, f_lo = 0.0, w_v - p  # > 0: v itself is too much
+    mu_hi = 2.0 * f_lo / grad2 if grad2 > 0.0 else 1.0  # the first-order estimate, then doubled until feasible
+    best = least
+    for _ in range(200):
+        x = _power_point(kb, v, lo, hi, mu_hi)
+        f_hi = _power_of(kb, x) - p
+        if f_hi <= 0.0:
+            best = x
+            break
+        mu_lo, f_lo = mu_hi, f_hi
+        mu_hi *= 4.0
+    else:
+        return least
+    side = 0
+    for _ in range(60):
+        if f_hi >= -1e-12 * p or mu_hi - mu_lo <= 1e-15 * mu_hi:
+            break
+        mu = mu_hi - f_hi * (mu_hi - mu_lo) / (f_hi - f_lo)
+        if not mu_lo < mu < mu_hi:
+            mu = 0.5 * (mu_lo + mu_hi)
+        x = _power_point(kb, v, lo, hi, mu)
+        f = _power_of(kb, x) - p
+        if f <= 0.0:
+            mu_hi, f_hi, best = mu, f, x
+            if side == -1:
+                f_lo *= 0.5  # Illinois: the end that stays is halved, so the bracket closes from both sides
+            side = -1
+        else:
+            mu_lo, f_lo = mu, f
+            if side == 1:
+                f_hi *= 0.5
+            side = 1
+    return best
+
+
+def _power_point(kb: list[tuple[float, float]], v: list[float], lo: list[float], hi: list[float], mu: float
+                 ) -> list[float]:
+    """Per thrust the minimiser of (u - v_i)^2 + mu k |u|^{3/2} over [lo_i, hi_i]: with s = sqrt|u| on v_i's
+    side of zero, 2 (s^2 - |v_i|) + 1.5 mu k s = 0, the positive root; then clipped (a 1-D convex problem)."""
+    out = []
+    for (k, kr), vi, a, b in zip(kb, v, lo, hi, strict=False):
+        c = 0.75 * mu * (k if vi >= 0.0 else kr)  # s^2 + c s - |v| = 0
+        d = c + math.sqrt(c * c + 4.0 * abs(vi))
+        r = 2.0 * abs(vi) / d if d > 0.0 else 0.0  # (the root, without cancellation)
+        x = r * r if vi >= 0.0 else -r * r
+        out.append(a if x < a else b if x > b else x)
+    return out
+
+
+def _power_of(kb: list[tuple[float, float]], u: list[float]) -> float:
+    w = 0.0
+    for kk, ui in zip(kb, u, strict=False):
+        w += thruster_power(ui, kk)
+    return w
 
 
 def reverse_extra(u: list[float], k: list[float], k_rev: list[float]) -> float:
@@ -654,6 +748,34 @@ def _best_in_sector(best: float, c: float, d: float, a_min: float, a_max: float,
     return max((a_min, a_max), key=lambda t: c * math.cos(t) + d * math.sin(t))
 
 
+def _usable(x: list[float]) -> bool:
+    """x is all finite and not absurd (a scaled QP's solution is O(1) to O(1e8); 1e100 is garbage)."""
+    for xi in x:
+        if not -1e100 < xi < 1e100:  # NaN fails too
+            return False
+    return True
+
+
+def _guarded(solve: Callable[..., QPSolution], problem: QPProblem, *args: object) -> QPSolution:
+    """A backend's solve that may not raise: an exception (a solver's own error, a singular factorisation)
+    is a failed solve like any other, so the SQP layer falls back instead of the sample failing."""
+    try:
+        return solve(problem, *args)
+    except Exception as exc:  # noqa: BLE001 - whatever a solver raises, the sample must go on
+        return QPSolution(np.zeros(problem.f.size), False, f"raised {type(exc).__name__}", 0)
+
+
+def _fallback_step(p: QPProblem, m: int) -> list[float]:
+    """The least-squares step when both backends failed; if even that fails (a singular or non-finite
+    problem), no step: the line search then holds the previous output within this sample's limits."""
+    try:
+        x = _equality_step(p, m)
+    except (ArithmeticError, ValueError, np.linalg.LinAlgError):
+        return [0.0] * p.f.size
+    out = x.tolist()
+    return out if _usable(out) else [0.0] * p.f.size
+
+
 def _equality_step(p: QPProblem, m: int) -> Array:
     """The QP solved without a QP backend: the fallback step.
 
@@ -725,7 +847,13 @@ def _box_qp(hess: Array, c: Array, lb: Array, ub: Array) -> Array:
         target = x.copy()
         if free.any():
             rhs = -(c[free] + hess[np.ix_(free, ~free)] @ x[~free])
-            target[free] = np.linalg.solve(hess[np.ix_(free, free)], rhs)
+            h_ff = hess[np.ix_(free, free)]
+            try:
+                target[free] = np.linalg.solve(h_ff, rhs)
+            except np.linalg.LinAlgError:
+                # Positive definite in exact arithmetic (I + A'DA), singular in floats when A'DA is ~1e16
+                # times I (a saturating command at a tiny power): the least-squares solution instead.
+                target[free] = np.linalg.lstsq(h_ff, rhs, rcond=None)[0]
         step = target - x
         # Longest step toward the free minimiser that stays in the box; the first bound met joins the set.
         t, block = 1.0, -1
