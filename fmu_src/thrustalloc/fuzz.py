@@ -1,6 +1,6 @@
 """Contract fuzzer: random vessels with every DP feature and random events, every limit checked every sample.
 
-    thrustalloc fuzz --samples 200000 --seed 1 [--jobs J] [--json] [--save DIR]
+    thrustalloc fuzz --samples 200000 --seed 1 [--jobs J] [--json] [--save DIR] [--vessel FILE]
     thrustalloc fuzz --replay CASE_DIR
 
 Random vessels (models/vessels/README.md, every feature the schema allows: sector and full-circle azimuths,
@@ -12,9 +12,13 @@ iterations) and random event sequences (held commands, attainable and saturating
 non-finite and absurd commands; faults and group faults set and cleared; available power stepped down and
 up, to zero and back; step sizes 0.01-2 s) run through the public `Allocator.step`, and each output is
 checked against the contract below. Printed: the samples checked and the violations per check, and the
-liveness share. Exit status 1 when a check failed, a step raised, or the liveness share (search on)
-exceeds LIVENESS_MAX_SHARE. `--save DIR` writes a replayable case folder per violation (vessel.toml and
-events.json, as ../shared/repro-dp/ has them), a few per check.
+liveness share. Exit status 1 when a check failed, a step raised, a vessel the schema allows was refused,
+or the liveness share (search on) exceeds LIVENESS_MAX_SHARE. `--save DIR` writes a replayable case folder
+per violation (vessel.toml and events.json, as ../shared/repro-dp/ has them), a few per check, each from
+another vessel; `--replay DIR` runs the checks over such a folder (or a ../shared/repro-dp/ one). `--vessel`
+fuzzes the given vessel files (the library's) with random events instead of random vessels. Only the
+public API is stepped (Allocator, Allocation, Status; TAU_CLAMP_FACTOR; configuration.search_samples for the
+search's budget, as optimality.py does).
 
 The contract, per sample, given the previous output (u_p, alpha_p) (before the first sample: the
 allocator's state) and this sample's inputs (checks of the same names below):
@@ -46,14 +50,16 @@ allocator's state) and this sample's inputs (checks of the same names below):
   INPUT_REJECTED iff the command is not finite; INPUT_CLAMPED iff it was clamped.
 - loader (per vessel): a vessel the schema allows loads.
 
-Tolerances (REL_TOL = 1e-9 of the quantity's range, plus a tiny absolute): thrusts and thrust steps
-1e-9 (u_max - u_min) + 1e-9 N; angles and angle steps 1e-9 * 2 pi + 1e-12 rad (the zone check: the arc
-must enter a zone by more than that); forces 1e-9 tau_bound_j + 1e-9 (N, N m); power as above; the
-reported powers 1e-9 relative + 1e-6 W. The fault, full-circle range and status checks are exact.
+Tolerances (REL_TOL = 1e-9 of the quantity's range, plus a tiny absolute): thrusts and thrust steps 1e-9
+(u_max - u_min) + 1e-9 N; angles and angle steps 1e-9 * 2 pi + 1e-12 rad (the zone check: the arc must enter a
+zone by more than that, and u may exceed u_allowed by the thrust tolerance); forces 1e-9 tau_bound_j + 1e-9
+(N, N m); power as above; the reported powers 1e-9 relative + 1e-6 W. The fault, full-circle range and status
+checks are exact.
 
 Liveness (reported; a share, not a per-sample check). A held command is one whose command, faults,
 power and dt stay constant for a whole segment. Attainable held commands are built from a witness: a
-configuration drawn inside every limit with margins (thrust 10-80 % of its range, at least u_min;
+configuration drawn inside every limit with margins (thrust 10-80 % of u_max, or of u_min astern, within
+its limits, at times idle;
 azimuths at least 1 deg inside their sector and away from every zone edge, inside a zone only at 90 % of
 its u_allowed; each bus at most 80 % of its available power, else no witness) and the command set to
 what it gives, tau = B(alpha) beta u; that the command is attainable is thus decided here independently
