@@ -1372,9 +1372,12 @@ def save_case(f: Finding, directory: Path) -> Path:
 
 def replay(folder: Path) -> tuple[Report, list[tuple[int, str, str]]]:
     """Replay a case folder (vessel.toml, events.json) with the checks: the report and every violation
-    (sample, check, message)."""
-    vessel = load_vessel(folder / "vessel.toml")
+    (sample, check, message); a vessel the loader refuses is the loader's violation (sample -1)."""
     spec = json.loads((folder / "events.json").read_text(encoding="utf-8"))
+    try:
+        vessel = load_vessel(folder / "vessel.toml")
+    except VesselError as exc:
+        return Report(cases=0, vessels_refused=1), [(-1, "loader", str(exc))]
     run = Run(vessel, spec.get("options", {}), folder.name, "", keep=False)
     r = None
     for ev in spec["events"]:
@@ -1417,7 +1420,8 @@ def _run(args: argparse.Namespace) -> int:
         report, messages = replay(args.replay)
         for k, check, msg in messages:
             print(f"sample {k}: {check}: {msg}")
-        print(f"{report.samples} samples replayed, {len(messages)} violations")
+        print(f"{report.samples} samples replayed, {len(messages)} violations"
+              f"{' (the vessel was refused)' if report.vessels_refused else ''}")
         return 1 if messages else 0
     t0 = time.perf_counter()
     report = fuzz(args.samples, args.seed, args.jobs, args.vessel, args.progress)
