@@ -13,7 +13,12 @@ controller at the sample rate and reads the setpoints back. Two latencies are re
   the tau a cycle served. On a loaded machine the gateway's own figure can exceed the end-to-end one:
   its send() wakes the receiver, which may preempt it before it reads the clock.
 
-CPU is the gateway process's user+system time over the measuring window, in % of one core.
+CPU is the gateway process's user+system time over the measuring window, in % of one core. Also measured
+(the gateway tests assert only what holds on a loaded machine; these are the numbers): the cycle rate
+(GatewayStatus frames a second received here in the window; the period's, or tau's if slower) and, after
+the window, the watchdog: tau stops, and the time from the last tau's send() to the kernel receive
+timestamp of the first SAFE_TIMEOUT status (the timeout, 3 cycles, then up to a period and the grace to
+the next cycle).
 """
 
 from __future__ import annotations
@@ -158,7 +163,9 @@ def _measure(
     t_measure = t_start + warmup
     t_end = t_measure + duration
     cpu0 = wall0 = None
+    t_measured = math.nan  # when the window began (monotonic)
     k = 0
+    last_tau_wall = math.nan  # time.time() just before the newest tau's send()
     sent: dict[int, float] = {}  # alive counter -> wall time just before send(), for the measured frames
     last_sp_ts = math.nan  # receive timestamp of the newest last-thruster setpoint
     next_send = time.monotonic()
@@ -169,6 +176,7 @@ def _measure(
         measuring = now >= t_measure
         if measuring and cpu0 is None:
             cpu0, wall0 = _cpu_seconds(pid), time.monotonic()
+            t_measured = wall0
         if now >= next_send:
             # A slowly varying command, on the DBC's grid, so every cycle does real allocation work.
             x = round(60000 + 30000 * math.sin(0.7 * k * T), -2)
@@ -176,6 +184,7 @@ def _measure(
             counter = peer.tau_counter
             t_send = time.time()
             peer.send_tau(x, 0.0, n)
+            last_tau_wall = t_send
             if measuring:
                 sent[counter] = t_send
             else:
@@ -201,13 +210,32 @@ def _measure(
             status_missed.append(peer.snap.status["MissedDeadlines"])
     cpu = (_cpu_seconds(pid) - cpu0) / (time.monotonic() - wall0) * 100 if cpu0 is not None and wall0 else math.nan
     missed = int(status_missed[-1] - status_missed[0]) if len(status_missed) > 1 else 0
+    status_rate = len(status_missed) / (time.monotonic() - t_measured) if status_missed else math.nan
     return {
         "tau_frames": k,
         "gateway_latency": _summary(internal),
         "end_to_end_latency": _summary(e2e),
         "cpu_percent": cpu,
         "missed_deadlines_in_window": missed,
+        "status_rate_hz": status_rate,
+        "watchdog_trip_ms": _watchdog_trip(bus, peer, T, last_tau_wall) * 1e3,
+        "tau_timeout_ms": 3 * T * 1e3,  # the gateway's default, which the benchmark runs
     }
+
+
+def _watchdog_trip(bus: can.BusABC, peer: Any, T: float, last_tau_wall: float) -> float:
+    """Seconds from the last tau's send() (wall clock) to the kernel receive timestamp of the first SAFE_TIMEOUT
+    status, sending no more tau; NaN if it does not come within a few seconds."""
+    from .dbc import GatewayState
+
+    end = time.monotonic() + 10 * T + 2.0
+    while (left := end - time.monotonic()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is None or peer.absorb(msg) != "GatewayStatus":
+            continue
+        if peer.snap.status.get("State") == GatewayState.SAFE_TIMEOUT:
+            return float(msg.timestamp) - last_tau_wall
+    return math.nan
 
 
 def _fmu_for_rate(rate: float, out_dir: Path) -> Path:
@@ -293,12 +321,12 @@ def _print_row(r: dict[str, Any], header: bool) -> None:
     if header:
         print(
             f"{'trigger':>7} {'frames':>6} {'Hz':>5} {'gateway median/p99 ms':>22} {'end-to-end median/p99 ms':>25} "
-            f"{'CPU %':>6} {'missed':>6}"
+            f"{'CPU %':>6} {'missed':>6} {'cycles/s':>8} {'trip ms':>7}"
         )
     g, e = r["gateway_latency"], r["end_to_end_latency"]
     print(
         f"{r['trigger']:>7} {r['auth']:>6} {r['rate_hz']:>5.0f} {g['median_ms']:>10.3f} / {g['p99_ms']:<9.3f}"
         f" {e['median_ms']:>12.3f} / {e['p99_ms']:<10.3f} {r['cpu_percent']:>6.1f} "
-        f"{r['missed_deadlines_in_window']:>6d}",
+        f"{r['missed_deadlines_in_window']:>6d} {r['status_rate_hz']:>8.1f} {r['watchdog_trip_ms']:>7.0f}",
         flush=True,
     )
