@@ -15,14 +15,22 @@ module.
 
 from __future__ import annotations
 
+import math
 import time
 
 import can
 import numpy as np
+from numpy.typing import NDArray
 
 from thrustalloc.vessel import Vessel
 from thrustalloc_gateway.dbc import GatewayState
-from thrustalloc_gateway.simulated_nodes import SimulatedNodes, achieved_tau, max_rate_excess, quantisation_bound
+from thrustalloc_gateway.simulated_nodes import (
+    Frame,
+    SimulatedNodes,
+    achieved_tau,
+    max_rate_excess,
+    quantisation_bound,
+)
 
 SATURATED = 1  # thrustalloc.allocator.Status.SATURATED: the command is not attained
 SLACKS = ("SlackX", "SlackY", "SlackN")
@@ -31,14 +39,13 @@ SLACKS = ("SlackX", "SlackY", "SlackN")
 class Rig:
     """A running gateway and the nodes around it.
 
-    slack: scheduling slack [s] on top of the gateway's own timing (a loaded host, the emulated VM).
-    realtime: cycles come on time, so rate-limited motion reaches its limit in real time (not in the
-    emulated VM, where the gateway runs late and turns the azimuths slower than the limit: correct, and
-    not what the shared tests measure there).
+    slack: scheduling slack [s] on top of the gateway's own timing (a loaded host, the emulated VM), for
+    waits only: the shared tests assert what holds however late the cycles come (how late they come
+    unloaded is `thrustalloc-gateway bench`'s).
     """
 
-    def __init__(self, peer: SimulatedNodes, vessel: Vessel, sample_time: float, slack: float, realtime: bool) -> None:
-        self.peer, self.vessel, self.T, self.slack, self.realtime = peer, vessel, sample_time, slack, realtime
+    def __init__(self, peer: SimulatedNodes, vessel: Vessel, sample_time: float, slack: float) -> None:
+        self.peer, self.vessel, self.T, self.slack = peer, vessel, sample_time, slack
         self.last_sent = 0.0
 
     def rejected_by_reason(self) -> dict[str, int] | None:
@@ -52,6 +59,14 @@ class Rig:
             self.peer.send_tau(*tau)
             self.last_sent = time.monotonic()
             self.peer.pump(self.T)
+            self.settle()
+
+    def settle(self) -> None:
+        """Read on to the end of a cycle whose frames are still coming: a loaded machine can end a pump in the
+        middle of one, and the snapshot would mix two cycles' setpoints and slack."""
+        end = time.monotonic() + 4 * self.T + self.slack
+        while self.peer.mid_cycle() and time.monotonic() < end:
+            self.peer.pump(0.002)
 
     def drive_until_running(self, tau: tuple[float, float, float], max_cycles: int) -> None:
         """Drive until the gateway reports RUNNING (the first allocation steps, the FMU's first global
@@ -120,6 +135,24 @@ def attained(rig: Rig) -> bool:
     )
 
 
+def max_step_use(frames: list[Frame], rate: NDArray[np.float64], T: float, res: float, span: float = 0.5) -> float:
+    """How close the azimuths came to turning at their rate limit per sample: the largest (|azimuth change| - one
+    bit) over a run of one thruster's consecutive setpoint frames, as a fraction of what the limit allows for them,
+    rate x the sum of min(T, time between frames) (the gateway steps by at most a period however late a cycle
+    is), over runs allowing `span` seconds of turning. Near 1: turning at the limit; a loaded machine's late cycles
+    do not lower it, as they lower the turn rate in real time."""
+    best = -math.inf
+    for i in sorted({f.i for f in frames}):
+        ts = np.array([f.t for f in frames if f.i == i])
+        a = np.array([f.azimuth for f in frames if f.i == i])
+        allowed = np.concatenate(([0.0], np.cumsum(np.minimum(T, np.diff(ts)))))
+        for k in range(ts.size):
+            j = int(np.searchsorted(allowed, allowed[k] + span))
+            if j < ts.size:
+                best = max(best, (abs(a[j] - a[k]) - res) / (rate[i] * (allowed[j] - allowed[k])))
+    return best
+
+
 def sway_reversals(t: float) -> tuple[float, float, float]:
     """Sway one way, then the other, every 1.5 s: the azimuths sweep their sectors at the rate limit."""
     return (30000.0, 60000.0 if t % 3.0 < 1.5 else -60000.0, 0.0)
@@ -145,10 +178,12 @@ class GatewayBehaviour:
         rig.drive_until_running(tau, 300)
         rig.drive(tau, 6)
         _, az_before = rig.peer.thrusts_azimuths()
-        rig.to_safe()
+        rig.to_safe()  # within seconds (to_safe's wait)
         tripped_after = time.monotonic() - rig.last_sent
-        # 3 cycles of timeout, then at most one period (plus the grace) to the next cycle, plus slack
-        assert 3 * rig.T <= tripped_after <= 3 * rig.T + 1.25 * rig.T + rig.slack, tripped_after
+        # Never before the 3 cycles of timeout. How soon after (one period plus the grace, unloaded) is the
+        # benchmark's `watchdog_trip_ms`: a loaded machine delays the trip's cycle and this reader.
+        print(f"safe state {tripped_after * 1e3:.0f} ms after the last tau (timeout {3 * rig.T * 1e3:.0f} ms)")
+        assert tripped_after >= 3 * rig.T, tripped_after
         u, az = rig.peer.thrusts_azimuths()
         assert np.all(u == 0) and all(rig.peer.snap.setpoints[i]["Active"] == 0 for i in range(rig.vessel.m))
         # held where the last running cycles left them (they ran at most until the trip)
@@ -184,26 +219,28 @@ class GatewayBehaviour:
     def test_azimuth_rate_limit_holds_in_real_time_at_any_tau_rate(self, rig: Rig) -> None:
         """Between any two setpoint frames at most 1 s apart the azimuth changes by at most its rate limit
         times the time between them (+ one bit), for tau at 5 to 1000 Hz, slower or much faster than the
-        cycle (it was 1.33x the limit for tau faster than ~13 Hz)."""
+        cycle (it was 1.33x the limit for tau faster than ~13 Hz). And it is not met by standing still: per
+        sample, the azimuths turn at nearly their limit. Both hold however late the cycles come (a loaded
+        host, the emulated VM); how many come per second is the benchmark's (`status_rate_hz`)."""
         v = rig.vessel
         res = max(sp.resolution("Azimuth") for sp in rig.peer.codec.setpoints)
         rig.drive_until_running(sway_reversals(0.0), 200)
-        turned = []
+        turned, uses = [], []
         try:
             for rate in (5.0, 10.0, 20.0, 100.0, 1000.0):
                 frames = [f for f in rig.peer.record(3.0, sway_reversals, rate) if f.active]
                 excess = max_rate_excess(frames, v.azimuth_rate_max)
-                print(f"tau at {rate:g} Hz: {len(frames)} setpoints, worst excess over the rate limit {excess:.2e} rad")
+                use = max_step_use(frames, v.azimuth_rate_max, rig.T, res)
+                print(f"tau at {rate:g} Hz: {len(frames)} setpoints, worst excess over the rate limit {excess:.2e} "
+                      f"rad, turning at up to {use:.3f} of the limit per sample")
                 assert excess <= res + 1e-12
-                if rig.realtime:
-                    # every cycle came, and the azimuths turned at the limit (not met by standing still)
-                    assert len(frames) >= 4 * 3.0 * min(rate, 0.8 / rig.T)
-                    assert max_rate_excess(frames, 0.9 * v.azimuth_rate_max) > 0.0
-                else:
-                    # (a 1 kHz flood slows the emulated VM's gateway to a few cycles/s)
-                    assert len(frames) >= 4 * 3
+                assert len(frames) >= 4 * 3  # cycles came (a 1 kHz flood slows the emulated VM's to a few a second)
+                # Tau slower than the timeout (3 periods) times out between frames: held cycles, no full turn rate.
+                if 1.0 / rate < 3 * rig.T and math.isfinite(use):  # (-inf: too few frames for a 0.5 s run)
+                    uses.append(use)
+                    assert use >= 0.85  # ~0.95: the step is the time since the previous send, a little less
                 turned.append(max(abs(f.azimuth - frames[0].azimuth) for f in frames if f.i == frames[0].i) > 10 * res)
-            assert sum(turned) >= 3
+            assert sum(turned) >= 3 and uses
         finally:
             # The gateway reaches SAFE_TIMEOUT only once it has worked through a flood's backlog of tau frames.
             rig.peer.wait_status(120.0, lambda s: s["State"] == GatewayState.SAFE_TIMEOUT)

@@ -69,9 +69,11 @@ def test_an_undecodable_datagram_is_a_rejected_frame_not_a_bus_failure() -> None
         with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
             s.sendto(b"\x00not a python-can datagram", (GROUP, PORT))
         n0 = peer.snap.status_count
-        for _ in range(6):
+        for _ in range(40):  # five cycles after the datagram (six tau periods, unloaded; more on a loaded machine)
             peer.send_tau(50000.0, 0.0, 0.0)
             peer.pump(0.05)
+            if peer.snap.status_count - n0 >= 5:
+                break
         assert gw.stats.rejected["undecodable"] == 1
         assert gw.stats.bus_failures == 0 and gw.stats.bus_recoveries == 0
         assert peer.snap.status_count - n0 >= 5 and peer.snap.status["State"] == GatewayState.RUNNING

@@ -48,6 +48,7 @@ class SimulatedNodes:
         self.fb_counter = [0] * codec.m
         self.bus_counter: dict[int, int] = {}
         self.snap = Snapshot()
+        self.last_absorbed: str | None = None  # the newest gateway frame's message name
         self._sp_index = {sp.frame_id: i for i, sp in enumerate(codec.setpoints)}
         self._bus_index = {b.frame_id: j for j, b in enumerate(codec.bus_power)}
 
@@ -111,6 +112,7 @@ class SimulatedNodes:
                 return None
             data = res
         name, vals, ok = self.codec.decode_any(fid, data)
+        self.last_absorbed = name
         if not ok:
             self.snap.bad_crc += 1
             return name
@@ -176,6 +178,12 @@ class SimulatedNodes:
                 out.append(Frame(float(msg.timestamp), i, int(sp["Active"]), sp["Thrust"], sp["Azimuth"],
                                  int(self.snap.status.get("State", -1))))
         return out
+
+    def mid_cycle(self) -> bool:
+        """Whether the newest frame read is one of a cycle whose GatewayTiming (sent after its setpoints and status)
+        has not come yet: the snapshot then mixes two cycles' frames."""
+        n = self.last_absorbed
+        return n is not None and n != "GatewayTiming" and not n.startswith("BusPower")
 
     def thrusts_azimuths(self) -> tuple[NDArray[np.float64], NDArray[np.float64]]:
         """The last setpoints received: thrusts [N] and azimuths [rad], one per thruster."""
