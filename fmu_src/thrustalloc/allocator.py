@@ -31,6 +31,11 @@ CROSS_COMMAND_CHANGE = 0.05
 
 Array = NDArray[np.float64]
 
+# A full-circle azimuth turns at most this far in one sample [rad], whatever its rate and the step size: its
+# output is an angle in (-pi, pi], and a servo turns to it the shorter way, so a step of pi or more would
+# sweep the other arc than the allocator planned (through a zone it meant to go round).
+FULL_CIRCLE_STEP = 0.9 * math.pi
+
 # Commands beyond this multiple of what the thrusters can ever produce are clamped (and flagged):
 # the slack absorbs any unattainable command, but 1e300 squared would overflow the criterion.
 TAU_CLAMP_FACTOR = 10.0
@@ -119,7 +124,7 @@ class AllocatorState:
         """The state as bytes (magic, m, then little-endian float64s): what FMI state serialisation stores."""
         m = self.alpha.size
         lam = np.zeros(3) if self.lam is None else self.lam
-        search = np.array(SearchState().to_list(m)) if self.search is None else self.search
+        search = np.array(SearchState().to_list(m)) if self.search is None else self.search  # (+ n_bus values)
         crossing = np.tile([0.0, 0.0, np.nan, np.nan, np.nan], m) if self.crossing is None else self.crossing
         liveness = np.array(_NO_STALL) if self.liveness is None else self.liveness
         values = np.concatenate([self.alpha, self.u, self.tau_command, lam, crossing, liveness, search]).astype("<f8")
@@ -131,7 +136,9 @@ class AllocatorState:
         if len(data) < 8:
             raise ValueError(f"not a thrust-allocator state: {len(data)} bytes")
         magic, m = struct.unpack_from("<4sI", data)
-        if magic != b"TAS6" or m > 10_000 or len(data) != 8 + 8 * (7 * m + 11 + SearchState.size(m)):
+        # The search's tail has one value per bus (Allocator.set_state checks it against the vessel).
+        extra = len(data) - 8 - 8 * (7 * m + 11 + SearchState.size(m))
+        if magic != b"TAS6" or m > 10_000 or extra < 0 or extra % 8 or extra > 8 * 1000:
             raise ValueError("not a thrust-allocator state (or one from another version)")
         v = np.frombuffer(data, dtype="<f8", offset=8).astype(float)
         return cls(v[:m].copy(), v[m : 2 * m].copy(), v[2 * m : 2 * m + 3].copy(), v[2 * m + 3 : 2 * m + 6].copy(),
@@ -254,7 +261,8 @@ class Allocator:
             if ct is not None:
                 crossing[5 * i + 2 : 5 * i + 5] = ct
         return AllocatorState(np.array(self._z[m:]), np.array(self._z[:m]), np.array(self._tau), np.array(self._lam),
-                              np.array(self._search_state.to_list(m)), np.array(crossing), np.array(self._stall))
+                              np.array(self._search_state.to_list(m, len(self._bus_members))), np.array(crossing),
+                              np.array(self._stall))
 
     def get_state(self) -> AllocatorState:
         """The same as `state` (a snapshot), for callers that expect a getter."""
@@ -276,7 +284,8 @@ class Allocator:
                 raise ValueError(f"state.{name}[{int(np.argmin(ok))}] = {value[np.argmin(ok)]} is outside its limits")
         if not (np.isfinite(state.tau_command).all() and np.isfinite(lam).all()):
             raise ValueError("state.tau_command or state.lam is not finite")
-        search = SearchState() if state.search is None else SearchState.from_list(state.search.tolist(), m)
+        n_bus = len(self._bus_members)
+        search = SearchState() if state.search is None else SearchState.from_list(state.search.tolist(), m, n_bus)
         z = self._wrapped(np.concatenate([state.u, state.alpha]).astype(float).tolist())
         crossing: list[Crossing | None] = [None] * m
         cross_tau: list[list[float] | None] = [None] * m
@@ -322,7 +331,11 @@ class Allocator:
         """Thrust, sector and rate limits for this sample, intersected; faulted thrusters pinned; the buses'
         power limits (when finite) applied to their thrusters' bounds (`_power_bounds`)."""
         if self._rate_dt[0] != dt:
-            self._rate_dt = (dt, [r * dt for r in self._z_rate])
+            steps = [r * dt for r in self._z_rate]
+            for i, full in enumerate(self._full_circle):
+                if full and steps[self._m + i] > FULL_CIRCLE_STEP:
+                    steps[self._m + i] = FULL_CIRCLE_STEP
+            self._rate_dt = (dt, steps)
         z, rate, m = self._z, self._rate_dt[1], self._m
         lo, hi = [], []
         for zmin, zmax, zi, r in zip(self._z_min, self._z_max, z, rate, strict=False):
@@ -669,7 +682,7 @@ class Allocator:
         st[0], st[1] = 0.0, st[1] + 1.0
         self._cross_tau = [None] * self._m
         if self._search is not None:
-            self._search.begin(self._search_state, tau, healthy, z_new, lam)
+            self._search.begin(self._search_state, tau, healthy, z_new, lam, self._search_state.power)
 
     def qp(
         self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None,
@@ -720,8 +733,8 @@ class Allocator:
         search = self._search
         moved = False
         if search is not None:
-            if search.changed(self._search_state, t, bounds.healthy):
-                search.begin(self._search_state, t, bounds.healthy, z_k, lam)
+            if search.changed(self._search_state, t, bounds.healthy, available):
+                search.begin(self._search_state, t, bounds.healthy, z_k, lam, available)
             if self._search_state.target is not None and not search.migration_done(self._search_state, dt):
                 z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state, t)
                 if moved:

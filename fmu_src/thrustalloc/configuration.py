@@ -108,9 +108,11 @@ class SearchState:
     target: list[float] | None = None  # azimuths the allocator is migrating to
     credit: float = 0.0  # iterations earned (ITERATIONS_PER_SECOND x time) and not yet run, < 1 after a sample
     migrating: float = 0.0  # seconds spent turning toward the current target (see `migration_done`)
+    # The available power per bus the search is for (None: no finite limit); its starts meet it.
+    power: list[float] | None = None
 
-    def to_list(self, m: int) -> list[float]:
-        """The state as a flat list of SearchState.size(m) floats (NaN for what is unset)."""
+    def to_list(self, m: int, n_bus: int = 0) -> list[float]:
+        """The state as a flat list of SearchState.size(m, n_bus) floats (NaN for what is unset)."""
         nan = math.nan
         flat = [float(self.start), float(self.iteration), float(self.searches), float(self.rounds), self.local_j,
                 self.best_j, self.radius, self.credit, self.migrating]
@@ -120,13 +122,16 @@ class SearchState:
         flat += list(self.lam)
         flat += list(self.best_z) if self.best_z else [nan] * (2 * m)
         flat += list(self.target) if self.target is not None else [nan] * m
+        flat += list(self.power) if self.power is not None else [nan] * n_bus
         return flat
 
     @classmethod
-    def from_list(cls, flat: list[float], m: int) -> SearchState:
-        """The state `to_list` wrote for m thrusters; ValueError if the length is wrong."""
-        if len(flat) != cls.size(m):
-            raise ValueError(f"search state has {len(flat)} values, expected {cls.size(m)}")
+    def from_list(cls, flat: list[float], m: int, n_bus: int = 0) -> SearchState:
+        """The state `to_list` wrote for m thrusters and n_bus buses; ValueError if the length is wrong."""
+        if len(flat) == cls.size(m) and n_bus:  # written with no power (AllocatorState.to_bytes of a bare state)
+            flat = flat + [math.nan] * n_bus
+        if len(flat) != cls.size(m, n_bus):
+            raise ValueError(f"search state has {len(flat)} values, expected {cls.size(m, n_bus)}")
         it = iter(flat)
 
         def take(n: int) -> list[float]:
@@ -134,19 +139,20 @@ class SearchState:
 
         start, iteration, searches, rounds, local_j, best_j, radius, credit, migrating = take(9)
         tau, healthy, z, lam, best_z, target = take(3), take(m), take(2 * m), take(3), take(2 * m), take(m)
+        power = take(n_bus)
         return cls(
             tau=None if math.isnan(tau[0]) else tau,
             healthy=None if math.isnan(healthy[0]) else tuple(h != 0.0 for h in healthy),
             start=int(start), iteration=int(iteration), z=[] if math.isnan(z[0]) else z, lam=lam,
             radius=radius, local_j=local_j, best_j=best_j, best_z=[] if math.isnan(best_z[0]) else best_z,
             searches=int(searches), rounds=int(rounds), target=None if math.isnan(target[0]) else target,
-            credit=credit, migrating=migrating,
+            credit=credit, migrating=migrating, power=None if not power or math.isnan(power[0]) else power,
         )
 
     @staticmethod
-    def size(m: int) -> int:
-        """The length of the flat list of a search state for m thrusters."""
-        return 9 + 3 + m + 2 * m + 3 + 2 * m + m
+    def size(m: int, n_bus: int = 0) -> int:
+        """The length of the flat list of a search state for m thrusters and n_bus buses."""
+        return 9 + 3 + m + 2 * m + 3 + 2 * m + m + n_bus
 
 
 class ConfigurationSearch:
@@ -185,19 +191,29 @@ class ConfigurationSearch:
         return replace(weights, omega=tuple(PROXIMAL * o for o in weights.omega))
 
     # --- when to search --------------------------------------------------------------------------------
-    def changed(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None) -> bool:
-        """True if this command (or fault set) is new relative to the one searched for."""
+    def changed(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None,
+                power: list[float] | None = None) -> bool:
+        """True if this command (or fault set, or available power) is new relative to the one searched for."""
         if s.tau is None or s.healthy != healthy:
             return True
         for t, ts, sc in zip(tau, s.tau, self._tau_scale, strict=False):
             if abs(t - ts) > COMMAND_CHANGE * max(abs(ts), sc):
                 return True
+        if (power is None) != (s.power is None):
+            return True
+        if power is not None and s.power is not None:
+            for p, ps in zip(power, s.power, strict=False):
+                if p != ps and not abs(p - ps) <= COMMAND_CHANGE * max(p, ps):  # (inf against a number: new)
+                    return True
         return False
 
     def begin(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None, z_now: list[float],
-              lam: list[float]) -> None:
-        """Start a new search for this command and fault set from the current z and multipliers."""
+              lam: list[float], power: list[float] | None = None) -> None:
+        """Start a new search for this command, fault set and available power from the current z and
+        multipliers. The starts meet the power (their bounds carry it, as a sample's do: sqp.power_cap), so
+        a target is never a configuration the buses cannot feed."""
         s.tau, s.healthy, s.target, s.rounds = list(tau), healthy, None, 0
+        s.power = None if power is None else list(power)
         self._round(s, z_now, lam)
 
     def _round(self, s: SearchState, z_now: list[float], lam: list[float]) -> None:
@@ -258,8 +274,11 @@ class ConfigurationSearch:
             else:
                 lo.append(a)
                 hi.append(a)
-        bounds = SampleBounds(lo, hi, False, s.healthy)
+        bounds = SampleBounds(lo, hi, False, s.healthy, power=s.power)
         z = [min(max(zi, lo_i), hi_i) for zi, lo_i, hi_i in zip(z, lo, hi, strict=False)]
+        if s.power is not None:  # the start (or a clipped iterate) within the power, as the step's recovery
+            lin0 = step.layout.linearise(z[m:], s.healthy)
+            z[:m] = step.power_cap(lin0, z[:m], (0.0, 0.0, 0.0, 0.0), bounds)[0]
         lin = step.layout.linearise(z[m:], s.healthy)
         z, bounds, moved_idle = step.reposition_idle(lin, z, bounds, s.lam, self._full_circle)
         if moved_idle:
