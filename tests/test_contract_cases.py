@@ -19,11 +19,11 @@ from typing import Any
 import numpy as np
 import pytest
 
-from thrustalloc import Allocator, Status, load_vessel
+from thrustalloc import Status, load_vessel
 from thrustalloc.fuzz import Run, replay
 from thrustalloc.qp import QPProblem, QPSolution
 from thrustalloc.sqp import _fallback_step
-from thrustalloc.vessel import ZONE_SNAP, VesselError
+from thrustalloc.vessel import VesselError
 
 CASES = Path(__file__).parent / "contract_cases"
 REPLAYED = sorted(p for p in CASES.iterdir() if (p / "events.json").exists())
@@ -60,8 +60,8 @@ def test_touching_zones_load_in_every_turn(offset: float) -> None:
     pieces, zones = zone_layout(v.thrusters[0])
     assert len(zones) == 2 and len(pieces) == 1
     (a0, b0, _), (a1, b1, _) = zones
-    # one edge, the same float, in whichever order the turn put them
-    assert b0 == a1 or b1 + 0.0 == a0 + 2 * math.pi or abs((b1 - a0) % (2 * math.pi)) <= ZONE_SNAP
+    # one edge, the same float, in whichever order the turn put them (no sliver of a piece between them)
+    assert b0 == a1 or b1 == a0 + 2 * math.pi
 
 
 def test_overlapping_zones_are_still_refused() -> None:

@@ -750,10 +750,7 @@ def _best_in_sector(best: float, c: float, d: float, a_min: float, a_max: float,
 
 def _usable(x: list[float]) -> bool:
     """x is all finite and not absurd (a scaled QP's solution is O(1) to O(1e8); 1e100 is garbage)."""
-    for xi in x:
-        if not -1e100 < xi < 1e100:  # NaN fails too
-            return False
-    return True
+    return all(-1e100 < xi < 1e100 for xi in x)  # NaN fails too
 
 
 def _guarded(solve: Callable[..., QPSolution], problem: QPProblem, *args: object) -> QPSolution:
