@@ -1,7 +1,8 @@
 """The allocator's contract on the reproductions of issue 18 and under injected solver failures.
 
-tests/contract_cases/ holds each reproduction of ../shared/repro-dp/ (vessel file and samples; the liveness
-cases with the witness configuration that attains their last command): every one replays with no violation
+tests/contract_cases/ holds each reproduction of ../shared/repro-dp/ and each case `thrustalloc fuzz --save` found
+since (zone-full_circle_long_step, liveness-search_ignored_power) (vessel file and samples; the liveness cases
+with the witness configuration that attains their last command): every one replays with no violation
 of any check of thrustalloc.fuzz, and each liveness case ends with its command met. They are examples of
 classes of defect; the classes are asserted over random vessels in test_contract_fuzz.py.
 

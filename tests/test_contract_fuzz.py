@@ -73,7 +73,9 @@ def _violations(report: Any) -> dict[str, tuple[int, str, str]]:
 # --- the property tests ---------------------------------------------------------------------------------------
 
 
-@settings(max_examples=40, deadline=None)
+# derandomize: the same examples every run, so that CI cannot turn red by luck; the search for new defects
+# is `thrustalloc fuzz` (millions of samples, any seed), whose findings become cases in contract_cases/.
+@settings(max_examples=40, deadline=None, derandomize=True)
 @given(st.data())
 def test_every_random_vessel_the_schema_allows_loads(data: st.DataObject) -> None:
     """Touching zones, a zone's edge as the initial azimuth, zones across +-180 deg or in another turn: all legal."""
@@ -84,7 +86,7 @@ def test_every_random_vessel_the_schema_allows_loads(data: st.DataObject) -> Non
         pytest.fail(f"{exc}\n{json.dumps(d['thruster'])}")
 
 
-@settings(max_examples=60, deadline=None)
+@settings(max_examples=60, deadline=None, derandomize=True)
 @given(st.floats(-360.0, 360.0), st.floats(5.0, 120.0), st.floats(5.0, 120.0), st.booleans(),
        st.sampled_from(["first", "last", "free"]))
 def test_touching_zones_and_an_init_at_a_zone_edge_load(a: float, w1: float, w2: float, full: bool, init: str) -> None:
@@ -107,7 +109,8 @@ def test_touching_zones_and_an_init_at_a_zone_edge_load(a: float, w1: float, w2:
     parse_vessel(d, source="touching.toml")
 
 
-@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+@settings(max_examples=12, deadline=None, derandomize=True,
+          suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
 @given(st.data())
 def test_every_limit_holds_every_sample(data: st.DataObject) -> None:
     """Random vessel, allocator options and segments (holds, walks, steps, saturating and odd commands, faults,
