@@ -77,7 +77,7 @@ class SocketCanRig(Rig):
 
     def __init__(self, proc: subprocess.Popen[bytes], peer: SimulatedNodes, vessel: Vessel, log_file: Path,
                  stderr: Path, fmu: Path) -> None:
-        super().__init__(peer, vessel, vessel.sample_time, SLACK)
+        super().__init__(peer, vessel, vessel.sample_time, SLACK, emulated=IN_VM)
         self.proc, self.log_file, self.stderr, self.fmu = proc, log_file, stderr, fmu
 
     def reopen_peer(self) -> None:
