@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import copy
-import json
-import math
 import tomllib
 from pathlib import Path
 from typing import Any
@@ -12,6 +10,7 @@ from typing import Any
 import can
 import pytest
 
+from thrustalloc.fuzz import toml_value
 from thrustalloc.vessel import Vessel, load_vessel, parse_vessel, vessel_path
 from thrustalloc_gateway.codec import Codec
 from thrustalloc_gateway.config import DEFAULT_DBC
@@ -51,30 +50,16 @@ def make_vessel(data: dict[str, Any], source: str = "<test>") -> Vessel:
     return parse_vessel(copy.deepcopy(data), source=source)
 
 
-def _toml_value(v: Any) -> str:
-    if isinstance(v, bool):
-        return "true" if v else "false"
-    if isinstance(v, float) and not math.isfinite(v):
-        return "nan" if math.isnan(v) else ("inf" if v > 0 else "-inf")
-    if isinstance(v, int | float):
-        return repr(v)
-    if isinstance(v, str):
-        return json.dumps(v)
-    if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
-    raise TypeError(f"cannot write {v!r} as TOML")
-
-
 def to_toml(data: dict[str, Any]) -> str:
     """TOML text for a vessel-shaped dict: scalars, [tables] and [[arrays of tables]] one level deep."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)
+    lines = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)
              or (isinstance(v, list) and not (v and isinstance(v[0], dict)))]
     for k, v in data.items():
         if isinstance(v, dict):
-            lines += ["", f"[{k}]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in v.items()]
+            lines += ["", f"[{k}]"] + [f"{kk} = {toml_value(vv)}" for kk, vv in v.items()]
         elif isinstance(v, list) and v and isinstance(v[0], dict):
             for t in v:
-                lines += ["", f"[[{k}]]"] + [f"{kk} = {_toml_value(vv)}" for kk, vv in t.items()]
+                lines += ["", f"[[{k}]]"] + [f"{kk} = {toml_value(vv)}" for kk, vv in t.items()]
     return "\n".join(lines) + "\n"
 
 

@@ -727,7 +727,8 @@ def draw_options(d: Draw) -> dict[str, Any]:
             "sqp_iterations": d.choice([1, 1, 2])}
 
 
-def _toml_value(v: Any) -> str:
+def toml_value(v: Any) -> str:
+    """A TOML value (bool, number with inf/nan, string, list) written exactly: the file loads to the same floats."""
     if isinstance(v, bool):
         return "true" if v else "false"
     if isinstance(v, float) and not math.isfinite(v):
@@ -737,21 +738,21 @@ def _toml_value(v: Any) -> str:
     if isinstance(v, str):
         return json.dumps(v)
     if isinstance(v, list):
-        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+        return "[" + ", ".join(toml_value(x) for x in v) + "]"
     raise TypeError(f"cannot write {v!r} as TOML")
 
 
 def vessel_toml(data: dict[str, Any]) -> str:
     """TOML text of a vessel dict (floats written exactly: a file loads to the same vessel)."""
-    lines = [f"{k} = {_toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
+    lines = [f"{k} = {toml_value(v)}" for k, v in data.items() if not isinstance(v, dict | list)]
     if "weights" in data:
-        lines += ["", "[weights]"] + [f"{k} = {_toml_value(v)}" for k, v in data["weights"].items()]
+        lines += ["", "[weights]"] + [f"{k} = {toml_value(v)}" for k, v in data["weights"].items()]
     for bus in data.get("bus", []):
-        lines += ["", "[[bus]]"] + [f"{k} = {_toml_value(v)}" for k, v in bus.items()]
+        lines += ["", "[[bus]]"] + [f"{k} = {toml_value(v)}" for k, v in bus.items()]
     for t in data.get("thruster", []):
-        lines += ["", "[[thruster]]"] + [f"{k} = {_toml_value(v)}" for k, v in t.items() if k != "forbidden_zone"]
+        lines += ["", "[[thruster]]"] + [f"{k} = {toml_value(v)}" for k, v in t.items() if k != "forbidden_zone"]
         for z in t.get("forbidden_zone", []):
-            lines += ["[[thruster.forbidden_zone]]"] + [f"{k} = {_toml_value(v)}" for k, v in z.items()]
+            lines += ["[[thruster.forbidden_zone]]"] + [f"{k} = {toml_value(v)}" for k, v in z.items()]
     return "\n".join(lines) + "\n"
 
 
