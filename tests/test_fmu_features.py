@@ -159,8 +159,10 @@ def test_state_restores_bit_for_bit_mid_zone_crossing_under_a_power_limit(psv_fm
         return rows
 
     with FmuInstance(psv_fmu, instance_name="zone_state") as inst:
-        rows = steps(inst, 0, 360)
-        k_save = next(k for k in range(340, 360) if zone[0] < rows[k][0][psv.m + 1] < zone[1])
+        # After the trip, in the zone: the azimuth waits at its edge until its thrust has ramped down to the
+        # zone's level at its rate limit, then sweeps through (allocator._zone_bounds).
+        rows = steps(inst, 0, 420)
+        k_save = next(k for k in range(340, 420) if zone[0] < rows[k][0][psv.m + 1] < zone[1])
         assert rows[k_save][0][1] == 0.0  # inside the zone: no thrust (the zone's allowed level)
         inst.reset()
         steps(inst, 0, k_save + 1)

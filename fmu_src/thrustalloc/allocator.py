@@ -654,7 +654,7 @@ class Allocator:
         return z, bounds, moved
 
     def _watch_stall(self, tau: list[float], unmet: bool, z_new: list[float], healthy: tuple[bool, ...] | None,
-                     lam: list[float]) -> None:
+                     lam: list[float], power: list[float] | None) -> None:
         """Liveness: a command not met while the allocation stands still for STALL_SAMPLES is a stall (an
         azimuth on the wrong side of a zone, which the one-crossing-per-command rule keeps there, or a
         search that rested too early). Decision: the one-crossing rule is re-armed, so that a crossing is
@@ -682,7 +682,7 @@ class Allocator:
         st[0], st[1] = 0.0, st[1] + 1.0
         self._cross_tau = [None] * self._m
         if self._search is not None:
-            self._search.begin(self._search_state, tau, healthy, z_new, lam, self._search_state.power)
+            self._search.begin(self._search_state, tau, healthy, z_new, lam, power)
 
     def qp(
         self, tau: ArrayLike, faults: ArrayLike | None = None, dt: float | None = None,
@@ -733,7 +733,7 @@ class Allocator:
         search = self._search
         moved = False
         if search is not None:
-            if search.changed(self._search_state, t, bounds.healthy, available):
+            if search.changed(self._search_state, t, bounds.healthy):
                 search.begin(self._search_state, t, bounds.healthy, z_k, lam, available)
             if self._search_state.target is not None and not search.migration_done(self._search_state, dt):
                 z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state, t)
@@ -780,7 +780,7 @@ class Allocator:
             ):
                 status |= _POWER_LIMITED
         if self._zones is not None or search is not None:
-            self._watch_stall(t, bool(status & _SATURATED), z_k, bounds.healthy, lam)
+            self._watch_stall(t, bool(status & _SATURATED), z_k, bounds.healthy, lam, available)
         self._z, self._tau, self._lin, self._lam = z_k, t, lin, lam
         if search is not None:
             search.advance(self._search_state, z_k, dt)

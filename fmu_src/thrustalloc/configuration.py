@@ -191,20 +191,16 @@ class ConfigurationSearch:
         return replace(weights, omega=tuple(PROXIMAL * o for o in weights.omega))
 
     # --- when to search --------------------------------------------------------------------------------
-    def changed(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None,
-                power: list[float] | None = None) -> bool:
-        """True if this command (or fault set, or available power) is new relative to the one searched for."""
+    def changed(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None) -> bool:
+        """True if this command (or fault set) is new relative to the one searched for. A change of the
+        available power alone is not: the power management system moves it often (a trip, a reconnection,
+        load sharing), and each new search can start a migration, whose crossings cost thrust for a while;
+        a search takes the power as it is when it begins."""
         if s.tau is None or s.healthy != healthy:
             return True
         for t, ts, sc in zip(tau, s.tau, self._tau_scale, strict=False):
             if abs(t - ts) > COMMAND_CHANGE * max(abs(ts), sc):
                 return True
-        if (power is None) != (s.power is None):
-            return True
-        if power is not None and s.power is not None:
-            for p, ps in zip(power, s.power, strict=False):
-                if p != ps and not abs(p - ps) <= COMMAND_CHANGE * max(p, ps):  # (inf against a number: new)
-                    return True
         return False
 
     def begin(self, s: SearchState, tau: list[float], healthy: tuple[bool, ...] | None, z_now: list[float],
