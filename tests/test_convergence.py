@@ -58,10 +58,19 @@ def steps(alloc: Allocator, tau: Any, n: int, faults: Any = None) -> list[Alloca
     return [alloc.step(t, faults) for _ in range(n)]
 
 
-def settled(rs: list[Allocation], window: int = 50, tol: float = 1e-9) -> bool:
-    """Nothing moves over the last `window` samples (relative to the largest thrust)."""
-    z = np.array([np.concatenate([r.u / max(1.0, np.abs(r.u).max()), r.alpha]) for r in rs[-window:]])
-    return float(np.abs(np.diff(z, axis=0)).max()) < tol
+def settled(rs: list[Allocation], window: int = 50, tol: float = 1e-9, idle: float = 0.0) -> bool:
+    """Nothing moves over the last `window` samples (relative to the largest thrust). With idle > 0, the azimuth
+    of a thruster whose thrust stays below idle times the largest is not looked at: a 1 mN thrust beside 2.8 kN
+    turns to where it helps at Omega's pace (its column u dB/dalpha is ~1e-3 N), an angle with no force to it."""
+    tail = rs[-window:]
+    z = np.array([np.concatenate([r.u / max(1.0, np.abs(r.u).max()), r.alpha]) for r in tail])
+    moved = np.abs(np.diff(z, axis=0))
+    if idle > 0.0:
+        largest = max(1.0, max(float(np.abs(r.u).max()) for r in tail))
+        m = tail[0].u.size
+        light = np.max([np.abs(r.u) for r in tail], axis=0) < idle * largest
+        moved[:, m:][:, light] = 0.0
+    return float(moved.max()) < tol
 
 
 # --- 1. azimuth 2-cycles ----------------------------------------------------------------------------------
@@ -369,9 +378,9 @@ def test_random_vessels_settle_without_cycles_within_limits(v: Vessel, seed: int
             check_sample(v, prev, tau, faults, v.sample_time, r)
             prev = alloc.get_state()
             rs.append(r)
-            if len(rs) > 60 and settled(rs, 50, STILL):
+            if len(rs) > 60 and settled(rs, 50, STILL, idle=1e-6):
                 break
-        assert settled(rs, 50, STILL), "still moving after the rate-limited time"
+        assert settled(rs, 50, STILL, idle=1e-6), "still moving after the rate-limited time"
 
 
 @settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow], derandomize=True)

@@ -445,6 +445,10 @@ class SqpStep:
             # The command is met (lambda = 2 Q s is small): where idle azimuths point is then a matter of
             # the criterion's other terms (the penalty), which the QP and the global search weigh.
             return z_k, bounds, False
+        # Only the axes the command does not meet say where thrust would help: a met axis's price is the QP's
+        # rounding (a thruster without a yaw arm, under a yaw-only shortfall, was turned to and fro on a sway
+        # price of -1, a 2-cycle at its rate limit).
+        l0, l1, l2 = (l0 if abs(l0) > s0 else 0.0), (l1 if abs(l1) > s1 else 0.0), (l2 if abs(l2) > s2 else 0.0)
         moved = False
         lo, hi = bounds.lo, bounds.hi
         for i, ((b0, b1, b2), (x, y)) in enumerate(zip(lin.b, self.layout.xy, strict=False)):
