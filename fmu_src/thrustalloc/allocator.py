@@ -735,7 +735,8 @@ class Allocator:
         if search is not None:
             if search.changed(self._search_state, t, bounds.healthy):
                 search.begin(self._search_state, t, bounds.healthy, z_k, lam, available)
-            if self._search_state.target is not None and not search.migration_done(self._search_state, dt):
+            if self._search_state.target is not None and not search.power_moved(self._search_state, available) \
+                    and not search.migration_done(self._search_state, dt):
                 z_k, bounds, moved = self._migrate(z_k, bounds, self._search_state, t)
                 if moved:
                     status |= _MIGRATING

@@ -58,6 +58,7 @@ ROUNDS = 8  # rounds per command: then the search rests until the command or the
 ITERATIONS_PER_SECOND = 40.0  # local iterations per second of allocation time (4 a sample at 10 Hz)
 MAX_ITERATIONS_PER_SAMPLE = 4  # and never more in one sample (a slow rate, a long step)
 MIGRATE_GAIN = 0.005  # a target must be this much better (relative) than the current local minimum
+POWER_CHANGE = 0.2  # a bus's available power this much (relative) from the search's ends its migration
 MIGRATION_BUDGET = 1.5  # a migration is abandoned after this many times the longest whole turn takes (s)
 COMMAND_CHANGE = 0.02  # relative change of the command that makes it new (see `changed`)
 ARRIVED = 1e-9  # rad: a migrating azimuth this close to its target has arrived
@@ -215,6 +216,24 @@ class ConfigurationSearch:
     def _round(self, s: SearchState, z_now: list[float], lam: list[float]) -> None:
         s.local_j, s.best_j, s.best_z = math.inf, math.inf, []
         self._start(s, 0, z_now, lam)
+
+    def power_moved(self, s: SearchState, power: list[float] | None) -> bool:
+        """True (and the target dropped, the search resting) when a migration is in progress toward a target
+        found for markedly other available power (POWER_CHANGE of a bus's, or a limit appearing or going):
+        the configuration it chose may need thrust the buses no longer have (after a trip it turned an
+        azimuth toward where only the lost bus's thrusters made it useful, giving no thrust meanwhile). The
+        per-sample SQP goes on from where it is; a stall restarts the search with the power as it is then."""
+        if s.target is None:
+            return False
+        old = s.power
+        moved = (power is None) != (old is None)
+        if not moved and power is not None and old is not None:
+            for p, q in zip(power, old, strict=False):
+                if p != q and not abs(p - q) <= POWER_CHANGE * max(p, q):  # (inf against a number: moved)
+                    moved = True
+        if moved:
+            s.target, s.migrating, s.rounds = None, 0.0, ROUNDS
+        return moved
 
     def migration_done(self, s: SearchState, dt: float) -> bool:
         """Count dt toward the migration in progress; True (and the target dropped, the search resting until

@@ -110,6 +110,7 @@ ARMIJO = 1e-4  # sufficient-decrease fraction of the QP's predicted decrease
 POWER_ACTIVE = 0.95
 MAX_HALVINGS = 8  # t down to 1/256; below that the step is not worth taking
 ROUNDING = 1e-14  # a predicted decrease below this fraction of phi is at its rounding: no halving
+PRICE_ROUNDING = 1e-7  # a force price below this fraction of the largest is the QP's rounding (reposition_idle)
 
 
 @dataclass(slots=True)
@@ -162,6 +163,7 @@ class SqpStep:
         self._m = m = vessel.m
         self._n = 2 * m + 3
         self._unidirectional = (vessel.u_min >= 0.0).tolist()
+        self._arm = max(1.0, float(np.max(np.hypot(vessel.x, vessel.y))))  # m: the yaw price's lever
         self._k = vessel.k.tolist()
         # Reverse power coefficients, None where every thruster has k both ways (the plain, faster path).
         self._k_rev: list[float] | None = vessel.k_reverse.tolist() if vessel.has_reverse_power else None
@@ -445,10 +447,12 @@ class SqpStep:
             # The command is met (lambda = 2 Q s is small): where idle azimuths point is then a matter of
             # the criterion's other terms (the penalty), which the QP and the global search weigh.
             return z_k, bounds, False
-        # Only the axes the command does not meet say where thrust would help: a met axis's price is the QP's
-        # rounding (a thruster without a yaw arm, under a yaw-only shortfall, was turned to and fro on a sway
-        # price of -1, a 2-cycle at its rate limit).
-        l0, l1, l2 = (l0 if abs(l0) > s0 else 0.0), (l1 if abs(l1) > s1 else 0.0), (l2 if abs(l2) > s2 else 0.0)
+        # A price at the QP's rounding against the largest says nothing of where thrust helps: a thruster
+        # without a yaw arm, under a yaw-only shortfall (yaw price -1e9), was turned to and fro at its rate
+        # limit on a sway price of -1 N, a 2-cycle. Each axis as it weighs in lambda' b (yaw times the arm).
+        big = PRICE_ROUNDING * max(abs(l0), abs(l1), abs(l2) * self._arm)
+        l0, l1, l2 = (l0 if abs(l0) > big else 0.0), (l1 if abs(l1) > big else 0.0), \
+            (l2 if abs(l2) * self._arm > big else 0.0)
         moved = False
         lo, hi = bounds.lo, bounds.hi
         for i, ((b0, b1, b2), (x, y)) in enumerate(zip(lin.b, self.layout.xy, strict=False)):
