@@ -156,6 +156,11 @@ class SearchState:
         return 9 + 3 + m + 2 * m + 3 + 2 * m + m + n_bus
 
 
+def _abandon(s: SearchState) -> None:
+    """Drop the migration in progress; the search rests until the command, the faults or a stall restart it."""
+    s.target, s.migrating, s.rounds = None, 0.0, ROUNDS
+
+
 class ConfigurationSearch:
     """The multistart of the static problem, advanced a few local iterations per sample (module docstring)."""
 
@@ -232,7 +237,7 @@ class ConfigurationSearch:
                 if p != q and not abs(p - q) <= POWER_CHANGE * max(p, q):  # (inf against a number: moved)
                     moved = True
         if moved:
-            s.target, s.migrating, s.rounds = None, 0.0, ROUNDS
+            _abandon(s)
         return moved
 
     def migration_done(self, s: SearchState, dt: float) -> bool:
@@ -244,7 +249,7 @@ class ConfigurationSearch:
         s.migrating += dt
         if s.migrating <= self.migration_budget:
             return False
-        s.target, s.migrating, s.rounds = None, 0.0, ROUNDS
+        _abandon(s)
         return True
 
     # --- the search itself -----------------------------------------------------------------------------

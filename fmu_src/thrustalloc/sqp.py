@@ -331,7 +331,7 @@ class SqpStep:
                 least += g * ((lo[i] if g > 0.0 else hi[i]) - u_k[i])
             rows += row
             # Never below what the box allows, so the QP stays feasible (the slack is only on the force rows);
-            # the recovery then stops at the anchor, the least power the limits leave (power_cap).
+            # the recovery then returns the box's least thrusts, the least power the limits leave (power_cap).
             rhs.append(p - now if p - now >= least else least + 1e-9 * (abs(least) + p))
         return rows, rhs
 
